@@ -1,0 +1,171 @@
+#!/usr/bin/env python3
+"""Write the Zenoh router configuration of a fleet: mutual TLS plus access control.
+
+    python3 deploy/tls/make_acl.py FLEET N [--first-id K] [--tls-dir DIR] [--listen EP] > router-tls.json5
+
+Access control is matched on the common name of the certificate each client presented
+(``cert_common_names``, certificates from make_certs.sh).  A Zenoh ACL file cannot say
+"robot k may publish robot/k/..." for every k at once (no capture in key expressions or
+subjects), so this script writes one subject and one rule per robot.  Policy
+(``default_permission: "deny"``; explicit deny > explicit allow > default):
+
+* everyone (any valid certificate) may declare subscribers on ``zf/FLEET/**``, declare
+  liveliness tokens and liveliness subscribers on ``zf/FLEET/alive/**`` and query them,
+  and receive every publication under ``zf/FLEET/**`` (router egress);
+* ``world`` may put ``robot/*/sense``, ``world/truth``, ``world/obstacles``, ``world/events``;
+* ``robot-k`` may put ``robot/k/state``, ``robot/k/cmd``, ``robot/k/links``;
+* ``operator`` may put ``control/impair``;
+* ``recorder`` only subscribes: no put rule names it;
+* anything else (queries, deletes, other keys, other prefixes) is denied.
+
+The rules bind at the router, on messages from (ingress) and to (egress) its clients, so
+every process of the fleet must be a *client* of this router: peers that meet each
+other directly would bypass it.  Standard library only, so it runs on any machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+
+FLEET_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def _rule(rule_id: str, messages: list[str], flows: list[str], key_exprs: list[str]) -> dict:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "messages": messages,
+        "flows": flows,
+        "key_exprs": key_exprs,
+    }
+
+
+def access_control(fleet: str, robot_ids: list[int]) -> dict:
+    """The ``access_control`` section for fleet ``fleet`` with robots ``robot_ids``."""
+    root = f"zf/{fleet}"
+    rules = [
+        _rule(
+            "subscribe",
+            ["declare_subscriber"],
+            ["ingress", "egress"],
+            [f"{root}/**"],
+        ),
+        _rule(
+            "liveliness",
+            ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+            ["ingress", "egress"],
+            [f"{root}/alive/**"],
+        ),
+        _rule("deliver", ["put"], ["egress"], [f"{root}/**"]),
+        _rule(
+            "world-put",
+            ["put"],
+            ["ingress"],
+            [
+                f"{root}/robot/*/sense",
+                f"{root}/world/truth",
+                f"{root}/world/obstacles",
+                f"{root}/world/events",
+            ],
+        ),
+        _rule("operator-put", ["put"], ["ingress"], [f"{root}/control/impair"]),
+    ]
+    subjects: list[dict] = [
+        {"id": "anyone"},
+        {"id": "world", "cert_common_names": ["world"]},
+        {"id": "operator", "cert_common_names": ["operator"]},
+    ]
+    policies = [
+        {"id": "anyone", "rules": ["subscribe", "liveliness", "deliver"], "subjects": ["anyone"]},
+        {"id": "world", "rules": ["world-put"], "subjects": ["world"]},
+        {"id": "operator", "rules": ["operator-put"], "subjects": ["operator"]},
+    ]
+    for k in robot_ids:
+        name = f"robot-{k}"
+        rules.append(
+            _rule(
+                f"{name}-put",
+                ["put"],
+                ["ingress"],
+                [f"{root}/robot/{k}/state", f"{root}/robot/{k}/cmd", f"{root}/robot/{k}/links"],
+            )
+        )
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"id": name, "rules": [f"{name}-put"], "subjects": [name]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def router_config(fleet: str, robot_ids: list[int], tls_dir: str, listen: str) -> dict:
+    """A whole router configuration: TLS listener with mTLS, no scouting, the ACL."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [listen]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": f"{tls_dir}/ca.crt",
+                    "listen_certificate": f"{tls_dir}/router.crt",
+                    "listen_private_key": f"{tls_dir}/router.key",
+                    "enable_mtls": True,
+                    "close_link_on_expiration": True,
+                },
+            },
+        },
+        "access_control": access_control(fleet, robot_ids),
+    }
+
+
+def render(fleet: str, robot_ids: list[int], tls_dir: str, listen: str) -> str:
+    header = (
+        "// Zenoh router of fleet '{fleet}', robots {ids}: mutual TLS + access control.\n"
+        "// GENERATED by: python3 deploy/tls/make_acl.py {fleet} {n}{first}"
+        " --tls-dir {tls_dir} --listen {listen}\n"
+        "// Do not edit by hand; rerun the script for another fleet size.\n"
+        "// Certificates: deploy/tls/make_certs.sh. Every other process is a client.\n"
+    ).format(
+        fleet=fleet,
+        ids=", ".join(str(k) for k in robot_ids) or "none",
+        n=len(robot_ids),
+        first=f" --first-id {robot_ids[0]}" if robot_ids and robot_ids[0] != 1 else "",
+        tls_dir=tls_dir,
+        listen=listen,
+    )
+    body = json.dumps(router_config(fleet, robot_ids, tls_dir, listen), indent=2)
+    return header + body + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("fleet", help="fleet name: keys are zf/FLEET/...")
+    parser.add_argument("n", type=int, help="number of robots")
+    parser.add_argument("--first-id", type=int, default=1, help="id of the first robot (default 1)")
+    parser.add_argument(
+        "--tls-dir",
+        default="/etc/zformation/tls",
+        help="directory holding ca.crt, router.crt, router.key (default /etc/zformation/tls)",
+    )
+    parser.add_argument("--listen", default="tls/0.0.0.0:7447", help="router endpoint")
+    args = parser.parse_args(argv)
+    if not FLEET_RE.match(args.fleet):
+        parser.error(f"fleet name {args.fleet!r} must be letters, digits, '_' or '-'")
+    if args.n < 0 or args.first_id < 0:
+        parser.error("N and --first-id must be >= 0")
+    ids = list(range(args.first_id, args.first_id + args.n))
+    sys.stdout.write(render(args.fleet, ids, args.tls_dir.rstrip("/") or "/", args.listen))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

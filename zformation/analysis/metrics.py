@@ -1,0 +1,175 @@
+"""How a run is judged (SPEC §7), from the ground truth of a run log. Pure numpy.
+
+Fleets of up to ALL_PAIRS_LIMIT robots are judged on every pair; larger ones on the pairs
+the formation holds (template edges, or pairs closer than c at the end).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from zformation.config import Config, parse_config
+from zformation.control.formation import desired_distances, offsets_for
+from zformation.control.geometry import ObstacleSet
+from zformation.runlog import RunLog
+from zformation.sim.collisions import close_pairs
+
+ALL_PAIRS_LIMIT = 16
+CONVERGENCE_BAND = 0.05
+
+
+@dataclass
+class Metrics:
+    pairs: list[str]
+    final_distances: dict[str, float]
+    convergence_time: float | None
+    shape_distortion: float
+    passing_distortion: float | None
+    template_error: float | None
+    min_inter_robot_distance: float
+    min_obstacle_clearance: float | None
+    collisions: int
+    barycenter_error: float
+    duration: float
+    robots: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def judged_pairs(config: Config, final_xy: np.ndarray) -> np.ndarray:
+    """Pairs (P, 2) of column indices i < j that the metrics follow."""
+    n = len(final_xy)
+    if n <= ALL_PAIRS_LIMIT:
+        return np.array([(i, j) for i in range(n) for j in range(i + 1, n)],
+                        dtype=int).reshape(-1, 2)
+    if offsets_for(config) is not None:
+        d_star = desired_distances(config)
+        nearest = np.min(d_star + np.diag(np.full(n, np.inf)), axis=1)
+        return np.argwhere(np.triu(d_star <= 1.01 * nearest[:, None], 1))
+    return close_pairs(np.nan_to_num(final_xy, nan=1e12), config.control.interaction_range)
+
+
+def pair_distances(xy: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """d_ij(t) for xy (T, N, 2) -> (T, P)."""
+    return np.linalg.norm(xy[:, pairs[:, 1]] - xy[:, pairs[:, 0]], axis=-1)
+
+
+def convergence_time(times: np.ndarray, dist: np.ndarray, final: np.ndarray) -> float | None:
+    """First t after which every d_ij stays within ±5 % of its final value."""
+    outside = np.any(np.abs(dist - final) > CONVERGENCE_BAND * np.abs(final), axis=1)
+    if not outside.any():
+        return float(times[0])
+    last = int(np.flatnonzero(outside)[-1])
+    return float(times[last + 1]) if last + 1 < len(times) else None
+
+
+def compute_metrics(log: RunLog) -> Metrics:
+    config = parse_config(log.config)
+    xy = log.poses[..., :2]
+    times = log.times
+    final_xy = xy[-1]
+    pairs = judged_pairs(config, final_xy)
+    ids = log.ids
+    names = [f"{ids[i]}-{ids[j]}" for i, j in pairs]
+    dist = pair_distances(xy, pairs)
+    final = dist[-1]
+    radius = config.world.robot_radius
+    settled = times >= config.scenario.settle_time
+    template = offsets_for(config) is not None
+    reference = final
+    template_error = None
+    if template:
+        column = [config.ids.index(i) for i in ids]
+        d_star = desired_distances(config)[np.ix_(column, column)]
+        reference = d_star[pairs[:, 0], pairs[:, 1]]
+        template_error = float(np.nanmax(np.abs(final - reference))) if len(pairs) else 0.0
+    deviation = np.abs(dist - reference)
+    shape = float(np.nanmax(deviation[settled])) if settled.any() and len(pairs) else 0.0
+
+    clearance_min, passing = None, None
+    collisions = 0
+    if config.obstacles:
+        obstacles = ObstacleSet(config.obstacles)
+        flat = np.nan_to_num(xy.reshape(-1, 2), nan=1e12)
+        clearance = obstacles.clearance(flat).reshape(len(times), len(ids), -1) - radius
+        clearance_min = float(np.min(clearance))
+        near = np.min(clearance + radius, axis=(1, 2)) < config.control.d_obstacle
+        window = near & settled
+        if window.any() and len(pairs):
+            passing = float(np.nanmax(deviation[window]))
+        collisions += _onsets(clearance.reshape(len(times), -1) < 0.0)
+
+    min_gap, robot_hits = _inter_robot(xy, 2.0 * radius)
+    collisions += robot_hits
+    barycentre = np.nanmean(final_xy, axis=0)
+    return Metrics(
+        pairs=names,
+        final_distances={n: round(float(v), 6) for n, v in zip(names, final, strict=True)},
+        convergence_time=convergence_time(times, dist, final) if len(pairs) else None,
+        shape_distortion=shape,
+        passing_distortion=passing,
+        template_error=template_error,
+        min_inter_robot_distance=min_gap,
+        min_obstacle_clearance=clearance_min,
+        collisions=collisions,
+        barycenter_error=float(np.linalg.norm(barycentre - config.control.final_goal)),
+        duration=float(times[-1]),
+        robots=len(ids))
+
+
+def _onsets(flags: np.ndarray) -> int:
+    """Number of False→True transitions per column of flags (T, M), a start counting too."""
+    padded = np.vstack([np.zeros((1, flags.shape[1]), dtype=bool), flags])
+    return int(np.count_nonzero(padded[1:] & ~padded[:-1]))
+
+
+def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
+    """Smallest inter-robot distance over the run and the number of collision onsets."""
+    n = xy.shape[1]
+    if n < 2:
+        return float("inf"), 0
+    if n <= 64:
+        delta = xy[:, None, :, :] - xy[:, :, None, :]
+        gap = np.linalg.norm(delta, axis=-1)
+        iu = np.triu_indices(n, 1)
+        gaps = gap[:, iu[0], iu[1]]
+        return float(np.nanmin(gaps)), _onsets(gaps < collide)
+    smallest, active, onsets = float("inf"), set(), 0
+    for frame in np.nan_to_num(xy, nan=1e12):
+        pairs = close_pairs(frame, max(collide, 1e-9) * 4.0)
+        gaps = np.linalg.norm(frame[pairs[:, 0]] - frame[pairs[:, 1]], axis=1)
+        if len(gaps):
+            smallest = min(smallest, float(gaps.min()))
+        now = {tuple(p) for p, g in zip(pairs.tolist(), gaps, strict=True) if g < collide}
+        onsets += len(now - active)
+        active = now
+    return smallest, onsets
+
+
+def format_summary(m: Metrics) -> str:
+    """The human-readable summary `zformation analyze` prints."""
+    lines = [f"robots {m.robots}, duration {m.duration:.2f} s"]
+    if len(m.pairs) <= 16:
+        lines.append("final inter-distances [m]: " + ", ".join(
+            f"d{k.replace('-', '')}={v:.3f}" for k, v in m.final_distances.items()))
+    else:
+        values = np.array(list(m.final_distances.values()))
+        lines.append(f"final inter-distances over {len(values)} held pairs [m]: "
+                     f"min {values.min():.3f}, median {np.median(values):.3f}, "
+                     f"max {values.max():.3f}")
+    conv = "not reached" if m.convergence_time is None else f"{m.convergence_time:.2f} s"
+    lines.append(f"convergence time (±5 %): {conv}")
+    lines.append(f"shape distortion after settle time: {m.shape_distortion:.3f} m")
+    if m.passing_distortion is not None:
+        lines.append(f"shape distortion while passing obstacles: {m.passing_distortion:.3f} m")
+    if m.template_error is not None:
+        lines.append(f"largest template pair error at the end: {m.template_error:.3f} m")
+    lines.append(f"min inter-robot distance: {m.min_inter_robot_distance:.3f} m")
+    if m.min_obstacle_clearance is not None:
+        lines.append(f"min obstacle clearance: {m.min_obstacle_clearance:.3f} m")
+    lines.append(f"collisions: {m.collisions}")
+    lines.append(f"barycentre error at the end: {m.barycenter_error:.3f} m")
+    return "\n".join(lines)

@@ -1,0 +1,101 @@
+"""Figures of a run log: what the paper's Figs. 4–5 show. The only module importing matplotlib."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Circle as CirclePatch  # noqa: E402
+from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
+
+from zformation.analysis.metrics import judged_pairs, pair_distances  # noqa: E402
+from zformation.config import parse_config  # noqa: E402
+from zformation.control.geometry import Circle, Polygon, Segment  # noqa: E402
+from zformation.runlog import RunLog  # noqa: E402
+
+MAX_CURVES = 12
+
+
+def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
+    """Inter-distances d_ij(t) (left) and trajectories with obstacles and goal (right)."""
+    config = parse_config(log.config)
+    xy = log.poses[..., :2]
+    pairs = judged_pairs(config, xy[-1])
+    fig, (ax_d, ax_xy) = plt.subplots(1, 2, figsize=(13, 5.2))
+    law = {"consensus": "consensus avoidance, law (20)",
+           "individual": "individual avoidance, law (18)"}[config.control.avoidance]
+    fig.suptitle(title or f"{config.scenario.name}: {len(log.ids)} robots, {law}, "
+                          f"c = {config.control.interaction_range:g} m")
+
+    dist = pair_distances(xy, pairs)
+    for col, (i, j) in enumerate(pairs[:MAX_CURVES]):
+        ax_d.plot(log.times, dist[:, col], lw=1.4, label=f"d{log.ids[i]}{log.ids[j]}")
+    if len(pairs) > MAX_CURVES:
+        ax_d.plot(log.times, dist.min(axis=1), "k--", lw=1, label="min over held pairs")
+        ax_d.plot(log.times, dist.max(axis=1), "k:", lw=1, label="max over held pairs")
+    ax_d.axhline(config.control.d, color="grey", ls="--", lw=0.8,
+                 label=f"d = {config.control.d:g} m")
+    ax_d.axvline(config.scenario.settle_time, color="grey", ls=":", lw=0.8,
+                 label="settle time")
+    ax_d.set_xlabel("time [s]")
+    ax_d.set_ylabel("inter-distance d_ij [m]")
+    ax_d.set_title("Inter-robot distances")
+    ax_d.grid(alpha=0.3)
+    ax_d.legend(fontsize=8, ncol=2)
+
+    _draw_obstacles(ax_xy, config.obstacles)
+    colours = plt.cm.tab10(np.arange(len(log.ids)) % 10)
+    for col, rid in enumerate(log.ids):
+        label = f"robot {rid}" if len(log.ids) <= 10 else None
+        ax_xy.plot(xy[:, col, 0], xy[:, col, 1], color=colours[col], lw=1.2, label=label)
+        ax_xy.plot(*xy[0, col], "o", color=colours[col], ms=5, mfc="white")
+        ax_xy.plot(*xy[-1, col], "o", color=colours[col], ms=5)
+    for frac in (0.0, 0.5, 1.0):
+        row = min(int(frac * (len(log.times) - 1)), len(log.times) - 1)
+        _draw_shape(ax_xy, xy[row], pairs)
+    bary = np.nanmean(xy, axis=1)
+    ax_xy.plot(bary[:, 0], bary[:, 1], "k--", lw=1, label="barycentre")
+    goal = config.control.final_goal
+    for _, gx, gy in config.control.waypoints:
+        ax_xy.plot(gx, gy, "x", color="black", ms=7)
+    ax_xy.plot(*goal, "*", color="gold", mec="black", ms=16, label="goal of the barycentre")
+    ax_xy.plot([], [], "o", color="grey", mfc="white", label="start")
+    ax_xy.plot([], [], "o", color="grey", label="end")
+    ax_xy.plot([], [], "-", color="grey", lw=0.6, alpha=0.6, label="formation at start/mid/end")
+    ax_xy.set_aspect("equal")
+    ax_xy.set_xlabel("x [m]")
+    ax_xy.set_ylabel("y [m]")
+    ax_xy.set_title("Trajectories of the robot centres")
+    ax_xy.grid(alpha=0.3)
+    ax_xy.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _draw_obstacles(ax, obstacles) -> None:
+    first = True
+    for o in obstacles:
+        label = "obstacle" if first else None
+        first = False
+        if isinstance(o, Circle):
+            ax.add_patch(CirclePatch(o.center, o.radius, color="dimgrey", alpha=0.6, label=label))
+        elif isinstance(o, Segment):
+            ax.plot([o.start[0], o.end[0]], [o.start[1], o.end[1]], color="dimgrey", lw=4,
+                    label=label)
+        elif isinstance(o, Polygon):
+            ax.add_patch(PolygonPatch(np.array(o.vertices), color="dimgrey", alpha=0.6,
+                                      label=label))
+
+
+def _draw_shape(ax, xy: np.ndarray, pairs: np.ndarray) -> None:
+    for i, j in pairs:
+        ax.plot([xy[i, 0], xy[j, 0]], [xy[i, 1], xy[j, 1]], "-", color="grey", lw=0.6,
+                alpha=0.6)

@@ -1,0 +1,149 @@
+"""The `zformation` command line: argparse at the edge, one function per command.
+
+Bad input (config, arguments, run logs) prints one line and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from zformation.errors import ConfigError, RunLogError
+
+EXIT_BAD_INPUT = 2
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("config", help="scenario TOML file")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a config value (TOML syntax)")
+
+
+def _net_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh json5 config file; --connect/--listen/--mode override it")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="zformation",
+        description="Consensus formation control of unicycle robots over Zenoh.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="batch simulation in one process, writes a run log")
+    _config_args(p)
+    p.add_argument("--out", default=None, help="run log path (default runs/<name>-<time>.mcap)")
+    p.add_argument("--plot", default=None, metavar="FIG.png", help="also write the figure")
+
+    p = sub.add_parser("analyze", help="metrics of a run log")
+    p.add_argument("run", help="RUN.mcap")
+    p.add_argument("--json", action="store_true", help="print JSON")
+
+    p = sub.add_parser("plot", help="figure of a run log (inter-distances and trajectories)")
+    p.add_argument("run", help="RUN.mcap")
+    p.add_argument("-o", "--out", required=True, help="FIG.png")
+
+    p = sub.add_parser("world", help="the world process: truth, physics and sensing")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+
+    p = sub.add_parser("robot", help="one robot process")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--id", type=int, required=True, help="robot id")
+
+    p = sub.add_parser("record", help="record every key of the fleet to MCAP")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--out", required=True, help="RUN.mcap")
+
+    p = sub.add_parser("launch", help="the main job: world, robots and recorder as processes")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--out", default=None, help="run log path (default runs/<name>-<time>.mcap)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--plot", default=None, metavar="FIG.png",
+                   help="figure path (default beside the run log)")
+
+    p = sub.add_parser("router", help="a Zenoh router, for deployments across machines")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE")
+    return parser
+
+
+def default_run_path(name: str) -> Path:
+    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from zformation.analysis.metrics import compute_metrics, format_summary
+    from zformation.config import load_config
+    from zformation.runlog import read_run_log
+    from zformation.sim.batch import run_batch
+
+    config = load_config(args.config, args.overrides)
+    out = Path(args.out) if args.out else default_run_path(config.scenario.name)
+    started = time.perf_counter()
+    run_batch(config, out)
+    elapsed = time.perf_counter() - started
+    print(f"wrote {out} ({config.ticks} ticks of {config.scenario.duration:g} s simulated in "
+          f"{elapsed:.2f} s)")
+    log = read_run_log(out)
+    print(format_summary(compute_metrics(log)))
+    if args.plot:
+        from zformation.analysis.plots import plot_run
+
+        print(f"figure: {plot_run(log, args.plot)}")
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from zformation.analysis.metrics import compute_metrics, format_summary
+    from zformation.runlog import read_run_log
+
+    log = read_run_log(args.run)
+    metrics = compute_metrics(log)
+    if args.json:
+        out = metrics.to_dict()
+        out["truncated"] = log.truncated
+        print(json.dumps(out, indent=2))
+    else:
+        if log.truncated:
+            print(f"note: {args.run} is truncated (not finalised); analysed what it holds")
+        print(format_summary(metrics))
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from zformation.analysis.plots import plot_run
+    from zformation.runlog import read_run_log
+
+    print(f"figure: {plot_run(read_run_log(args.run), args.out)}")
+    return 0
+
+
+COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, RunLogError) as exc:
+        print(f"zformation {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

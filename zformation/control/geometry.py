@@ -1,0 +1,146 @@
+"""Obstacles as β-agents (SPEC §3): circles, segments (walls) and polygons, with closest points.
+
+Positions are arrays of shape (N, 2). For robot i and obstacle k, the closest point
+p̂_{i,k} is the point of obstacle k's boundary nearest to p_i.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Circle:
+    center: tuple[float, float]
+    radius: float
+
+    def to_dict(self) -> dict:
+        return {"type": "circle", "center": list(self.center), "radius": self.radius}
+
+
+@dataclass(frozen=True)
+class Segment:
+    start: tuple[float, float]
+    end: tuple[float, float]
+
+    def to_dict(self) -> dict:
+        return {"type": "segment", "start": list(self.start), "end": list(self.end)}
+
+
+@dataclass(frozen=True)
+class Polygon:
+    vertices: tuple[tuple[float, float], ...]
+
+    def to_dict(self) -> dict:
+        return {"type": "polygon", "vertices": [list(v) for v in self.vertices]}
+
+
+Obstacle = Circle | Segment | Polygon
+
+
+def obstacle_from_dict(d: dict) -> Obstacle:
+    """Inverse of ``to_dict``; the input is assumed validated (config or wire decoding)."""
+    kind = d["type"]
+    if kind == "circle":
+        return Circle(tuple(map(float, d["center"])), float(d["radius"]))
+    if kind == "segment":
+        return Segment(tuple(map(float, d["start"])), tuple(map(float, d["end"])))
+    if kind == "polygon":
+        return Polygon(tuple(tuple(map(float, v)) for v in d["vertices"]))
+    raise ValueError(f"unknown obstacle type {kind!r}")
+
+
+def closest_point_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Closest points of segments [a_s, b_s] to points p: p (N, 2), a and b (S, 2) -> (N, S, 2)."""
+    ab = b - a
+    length2 = np.einsum("sk,sk->s", ab, ab)
+    safe = np.where(length2 > 0.0, length2, 1.0)
+    t = np.einsum("nsk,sk->ns", p[:, None, :] - a[None, :, :], ab) / safe
+    t = np.clip(np.where(length2 > 0.0, t, 0.0), 0.0, 1.0)
+    return a[None, :, :] + t[..., None] * ab[None, :, :]
+
+
+def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """y + R (p − y)/‖p − y‖ for circles (C,) and points (N, 2) -> (N, C, 2).
+
+    A point at the exact centre takes the direction +x, so the result is always defined.
+    """
+    delta = p[:, None, :] - center[None, :, :]
+    norm = np.linalg.norm(delta, axis=-1)
+    unit = np.where(norm[..., None] > 0.0, delta / np.where(norm > 0.0, norm, 1.0)[..., None],
+                    np.array([1.0, 0.0]))
+    return center[None, :, :] + radius[None, :, None] * unit
+
+
+def _point_in_polygon(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Even–odd rule: (N, 2) points, (V, 2) vertices -> (N,) bool."""
+    x, y = p[:, 0:1], p[:, 1:2]
+    x0, y0 = vertices[:, 0], vertices[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return np.count_nonzero(crosses & (x < x_at), axis=1) % 2 == 1
+
+
+class ObstacleSet:
+    """A fixed list of obstacles packed into arrays for vectorised closest points."""
+
+    def __init__(self, obstacles: tuple[Obstacle, ...] | list[Obstacle]):
+        self.obstacles = tuple(obstacles)
+        circles = [(k, o) for k, o in enumerate(self.obstacles) if isinstance(o, Circle)]
+        self._circle_index = np.array([k for k, _ in circles], dtype=np.intp)
+        self._circle_center = np.array([o.center for _, o in circles], dtype=float).reshape(-1, 2)
+        self._circle_radius = np.array([o.radius for _, o in circles], dtype=float)
+        starts, ends, owner = [], [], []
+        self._polygons: list[tuple[int, np.ndarray]] = []
+        for k, o in enumerate(self.obstacles):
+            if isinstance(o, Segment):
+                starts.append(o.start)
+                ends.append(o.end)
+                owner.append(k)
+            elif isinstance(o, Polygon):
+                v = np.array(o.vertices, dtype=float)
+                starts.extend(v)
+                ends.extend(np.roll(v, -1, axis=0))
+                owner.extend([k] * len(v))
+                self._polygons.append((k, v))
+        self._seg_start = np.array(starts, dtype=float).reshape(-1, 2)
+        self._seg_end = np.array(ends, dtype=float).reshape(-1, 2)
+        self._seg_owner = np.array(owner, dtype=np.intp)
+
+    def __len__(self) -> int:
+        return len(self.obstacles)
+
+    def closest_points(self, p: np.ndarray) -> np.ndarray:
+        """p̂_{i,k} for points p (N, 2) -> (N, K, 2)."""
+        n, k = len(p), len(self.obstacles)
+        out = np.zeros((n, k, 2))
+        if len(self._circle_index):
+            out[:, self._circle_index] = closest_point_on_circles(
+                p, self._circle_center, self._circle_radius)
+        if len(self._seg_owner):
+            q = closest_point_on_segments(p, self._seg_start, self._seg_end)
+            dist2 = np.sum((q - p[:, None, :]) ** 2, axis=-1)
+            for owner in np.unique(self._seg_owner):
+                cols = np.flatnonzero(self._seg_owner == owner)
+                best = cols[np.argmin(dist2[:, cols], axis=1)]
+                out[:, owner] = q[np.arange(n), best]
+        return out
+
+    def inside(self, p: np.ndarray) -> np.ndarray:
+        """(N, K) bool: point p_i lies strictly inside obstacle k (circles and polygons)."""
+        res = np.zeros((len(p), len(self.obstacles)), dtype=bool)
+        if len(self._circle_index):
+            dist = np.linalg.norm(p[:, None, :] - self._circle_center[None], axis=-1)
+            res[:, self._circle_index] = dist < self._circle_radius[None, :]
+        for k, v in self._polygons:
+            res[:, k] = _point_in_polygon(p, v)
+        return res
+
+    def clearance(self, p: np.ndarray) -> np.ndarray:
+        """(N, K) signed distance from p_i to obstacle k's boundary: negative inside."""
+        dist = np.linalg.norm(self.closest_points(p) - p[:, None, :], axis=-1)
+        return np.where(self.inside(p), -dist, dist)

@@ -1,0 +1,239 @@
+"""Wire messages: msgpack maps with string keys and "v": 1, one encode/decode pair each.
+
+Decoding validates shape, types and finiteness and raises ``MessageError`` with a short
+reason, which receivers count and drop (never a crash). Pure: no zenoh here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from zformation.control.geometry import Obstacle, obstacle_from_dict
+
+VERSION = 1
+MAX_OBSTACLES = 1024
+MAX_ROBOTS = 65536
+MAX_VERTICES = 256
+
+
+class MessageError(ValueError):
+    """A malformed message; ``reason`` is a short tag used to count rejections."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+def pack(obj: dict) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(data: bytes) -> dict:
+    """msgpack bytes to a dict with a supported version, else MessageError."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, max_array_len=1 << 20,
+                              max_map_len=1 << 16, max_str_len=1 << 20, max_bin_len=1 << 20)
+    except Exception as exc:  # msgpack raises many types on garbage
+        raise MessageError("undecodable", type(exc).__name__) from None
+    if not isinstance(obj, dict):
+        raise MessageError("not_a_map")
+    if obj.get("v") != VERSION:
+        raise MessageError("bad_version", repr(obj.get("v"))[:20])
+    return obj
+
+
+def _number(obj: dict, key: str) -> float:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise MessageError("bad_field", key)
+    if not math.isfinite(value):
+        raise MessageError("non_finite", key)
+    return float(value)
+
+
+def _integer(obj: dict, key: str, low: int = 0) -> int:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise MessageError("bad_field", key)
+    return value
+
+
+def _vector(value: Any, length: int, key: str) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) != length:
+        raise MessageError("bad_field", key)
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise MessageError("bad_field", key)
+        if not math.isfinite(v):
+            raise MessageError("non_finite", key)
+        out.append(float(v))
+    return tuple(out)
+
+
+def decode_obstacle(d: Any) -> Obstacle:
+    if not isinstance(d, dict):
+        raise MessageError("bad_obstacle")
+    kind = d.get("type")
+    if kind == "circle":
+        _vector(d.get("center"), 2, "center")
+        if _number(d, "radius") <= 0.0:
+            raise MessageError("bad_obstacle", "radius")
+    elif kind == "segment":
+        _vector(d.get("start"), 2, "start")
+        _vector(d.get("end"), 2, "end")
+    elif kind == "polygon":
+        vertices = d.get("vertices")
+        if not isinstance(vertices, list) or not 3 <= len(vertices) <= MAX_VERTICES:
+            raise MessageError("bad_obstacle", "vertices")
+        for v in vertices:
+            _vector(v, 2, "vertices")
+    else:
+        raise MessageError("bad_obstacle", "type")
+    return obstacle_from_dict(d)
+
+
+def _obstacles(obj: dict) -> tuple[Obstacle, ...]:
+    items = obj.get("obstacles")
+    if not isinstance(items, list) or len(items) > MAX_OBSTACLES:
+        raise MessageError("bad_field", "obstacles")
+    return tuple(decode_obstacle(o) for o in items)
+
+
+@dataclass(frozen=True)
+class Sense:
+    """World → robot i, once per control tick: its estimated pose and detected obstacles."""
+
+    id: int
+    tick: int
+    t: float
+    pose: tuple[float, float, float]
+    obstacles: tuple[Obstacle, ...]
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
+                     "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Sense:
+        o = unpack(data)
+        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
+                   _vector(o.get("pose"), 3, "pose"), _obstacles(o))
+
+
+@dataclass(frozen=True)
+class State:
+    """Robot i → everyone: what the paper's robots share (pose and detected obstacles).
+
+    velocity: the offset-point velocity u_i last commanded (for delay compensation);
+    stamp: the sender's wall clock (s) when published.
+    """
+
+    id: int
+    tick: int
+    t: float
+    seq: int
+    pose: tuple[float, float, float]
+    obstacles: tuple[Obstacle, ...]
+    velocity: tuple[float, float] = (0.0, 0.0)
+    stamp: float = 0.0
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
+                     "seq": self.seq, "pose": list(self.pose),
+                     "obstacles": [o.to_dict() for o in self.obstacles],
+                     "velocity": list(self.velocity), "stamp": self.stamp})
+
+    @classmethod
+    def decode(cls, data: bytes) -> State:
+        o = unpack(data)
+        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
+                   _vector(o.get("pose"), 3, "pose"), _obstacles(o),
+                   _vector(o.get("velocity"), 2, "velocity"), _number(o, "stamp"))
+
+
+@dataclass(frozen=True)
+class Command:
+    """Robot i → world: unicycle inputs (v [m/s], ω [rad/s]) for a control tick."""
+
+    id: int
+    tick: int
+    t: float
+    cmd: tuple[float, float]
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
+                     "cmd": list(self.cmd)})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Command:
+        o = unpack(data)
+        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
+                   _vector(o.get("cmd"), 2, "cmd"))
+
+
+@dataclass(frozen=True)
+class Truth:
+    """World → log: the ground truth at a control tick."""
+
+    tick: int
+    t: float
+    ids: tuple[int, ...]
+    poses: tuple[tuple[float, float, float], ...]
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "t": self.t, "tick": self.tick, "ids": list(self.ids),
+                     "poses": [list(p) for p in self.poses]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Truth:
+        o = unpack(data)
+        ids, poses = o.get("ids"), o.get("poses")
+        if (not isinstance(ids, list) or not isinstance(poses, list)
+                or len(ids) != len(poses) or len(ids) > MAX_ROBOTS):
+            raise MessageError("bad_field", "ids/poses")
+        for i in ids:
+            if isinstance(i, bool) or not isinstance(i, int):
+                raise MessageError("bad_field", "ids")
+        return cls(_integer(o, "tick"), _number(o, "t"), tuple(ids),
+                   tuple(_vector(p, 3, "poses") for p in poses))
+
+
+def encode_obstacles(obstacles: tuple[Obstacle, ...]) -> bytes:
+    """World → log, once: {"v": 1, "obstacles": [...]}."""
+    return pack({"v": VERSION, "obstacles": [o.to_dict() for o in obstacles]})
+
+
+def decode_obstacles(data: bytes) -> tuple[Obstacle, ...]:
+    return _obstacles(unpack(data))
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that happened: kind in joined, left, watchdog, collision, impair, ..."""
+
+    t: float
+    kind: str
+    id: int | None = None
+    detail: dict = field(default_factory=dict)
+
+    def encode(self) -> bytes:
+        obj = {"v": VERSION, "t": self.t, "kind": self.kind, "detail": self.detail}
+        if self.id is not None:
+            obj["id"] = self.id
+        return pack(obj)
+
+    @classmethod
+    def decode(cls, data: bytes) -> Event:
+        o = unpack(data)
+        kind, detail = o.get("kind"), o.get("detail", {})
+        if not isinstance(kind, str) or not isinstance(detail, dict):
+            raise MessageError("bad_field", "kind/detail")
+        rid = o.get("id")
+        if rid is not None:
+            rid = _integer(o, "id")
+        return cls(_number(o, "t"), kind, rid, detail)

@@ -1,0 +1,108 @@
+"""Batch simulation: the world and every robot in one process, faster than real time.
+
+Per control tick k (t = k Δt): log the truth, sense, every robot shares its state, every
+robot computes its command from its own sense and the states of tick k (law 18 or 20),
+then the world integrates Δt under the held commands. The fleet's laws are evaluated in
+one vectorised ``control_update``: the same function a robot process calls on its local
+view through ``RobotController`` (``local=True`` runs those controllers instead).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from zformation.config import Config
+from zformation.control.formation import desired_sigma_distances
+from zformation.control.laws import control_update, neighbour_edges, obstacle_push
+from zformation.control.robot import NeighbourView, RobotController
+from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
+from zformation.net import keys
+from zformation.net.messages import Event, State, Truth, encode_obstacles
+from zformation.runlog import RunLogWriter
+from zformation.sim.collisions import CollisionMonitor
+from zformation.sim.world import World
+
+
+def seconds_to_ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+@dataclass
+class BatchResult:
+    path: Path
+    ticks: int
+    collisions: int
+
+
+class _Fleet:
+    """The fleet's control state for the vectorised path: every I_i and u_i."""
+
+    def __init__(self, config: Config):
+        n = len(config.robots)
+        self.config = config
+        self.params = config.control.law_params()
+        self.integral = np.zeros((n, 2))
+        self.velocity = np.zeros((n, 2))
+        self.sigma_d = desired_sigma_distances(config)
+
+    def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float) -> np.ndarray:
+        c = self.config.control
+        p = offset_point(poses, c.offset)
+        closest = world.obstacles.closest_points(p)
+        push = obstacle_push(p, closest, visible, self.params)
+        i_idx, j_idx = neighbour_edges(p, c.interaction_range)
+        d_alpha = None if self.sigma_d is None else self.sigma_d[i_idx, j_idx]
+        u, self.integral = control_update(p, self.integral, push, i_idx, j_idx, c.goal_at(t),
+                                          self.params, 1.0 / c.rate, d_alpha)
+        self.velocity = u
+        return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
+
+
+def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResult:
+    """Simulate `config` and write its run log to `out`."""
+    rng = np.random.default_rng(np.random.SeedSequence(config.scenario.seed).spawn(1)[0])
+    world = World(config, rng)
+    fleet_name = config.scenario.name
+    dt = 1.0 / config.control.rate
+    ids = config.ids
+    truth_key = keys.world_key(fleet_name, "truth")
+    state_keys = [keys.robot_key(fleet_name, i, "state") for i in ids]
+    events_key = keys.world_key(fleet_name, "events")
+    # per-robot path when robots see different things (noise) or when asked
+    per_robot = local or config.world.obstacle_noise > 0.0
+    controllers = [RobotController(i, config) for i in ids] if per_robot else None
+    fleet = None if per_robot else _Fleet(config)
+    monitor = CollisionMonitor(config, world.obstacles)
+    with RunLogWriter(out, config.to_json()) as log:
+        log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
+        for k in range(config.ticks + 1):
+            t = k * dt
+            t_ns = seconds_to_ns(t)
+            log.write(truth_key, t_ns, Truth(k, t, ids, tuple(map(tuple, world.poses))).encode())
+            if k == config.ticks:
+                break
+            senses = world.sense()
+            states = [State(rid, k, t, k, tuple(s.pose.tolist()), s.obstacles,
+                            tuple((controllers[n].velocity if per_robot
+                                   else fleet.velocity[n]).tolist()), t)
+                      for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
+            for key, state in zip(state_keys, states, strict=True):
+                log.write(key, t_ns, state.encode())
+            if per_robot:
+                world.inputs = np.array([
+                    ctl.step(s.pose, s.obstacles,
+                             [NeighbourView(o.id, o.pose, o.obstacles, o.velocity)
+                              for o in states if o.id != ctl.id], t)
+                    for ctl, s in zip(controllers, senses, strict=True)])
+            else:
+                poses = np.array([s.pose for s in senses])
+                world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
+                                          world, t)
+            path = world.advance(dt, config.substeps)
+            for event in monitor.check(path, t + dt):
+                log.write(events_key, seconds_to_ns(event.t), event.encode())
+        log.write(events_key, t_ns, Event(t, "end", None, {"ticks": config.ticks}).encode())
+    return BatchResult(Path(out), config.ticks, monitor.count)

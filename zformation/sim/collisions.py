@@ -1,0 +1,64 @@
+"""Collision detection on the truth at world rate (SPEC §7): robot pairs closer than two
+radii, robots whose clearance to an obstacle is below one radius."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from zformation.config import Config
+from zformation.control.geometry import ObstacleSet
+from zformation.control.laws import DENSE_NEIGHBOUR_LIMIT
+from zformation.net.messages import Event
+
+
+def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:
+    """Pairs (P, 2), i < j, of points (N, 2) closer than `distance`."""
+    n = len(points)
+    if n <= DENSE_NEIGHBOUR_LIMIT:
+        delta = points[None, :, :] - points[:, None, :]
+        close = np.einsum("ijk,ijk->ij", delta, delta) < distance**2
+        return np.argwhere(np.triu(close, 1))
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(distance, output_type="ndarray")
+    if len(pairs):
+        gap = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+        pairs = np.sort(pairs[gap < distance], axis=1)
+    return pairs.reshape(-1, 2)
+
+
+class CollisionMonitor:
+    """Reports each collision once, when it begins."""
+
+    def __init__(self, config: Config, obstacles: ObstacleSet):
+        self.ids = config.ids
+        self.radius = config.world.robot_radius
+        self.obstacles = obstacles
+        self.count = 0
+        self._active: set[tuple] = set()
+
+    def check(self, path: np.ndarray, t_end: float) -> list[Event]:
+        """Events for collisions that begin along `path` (S, N, 3), stamped at t_end."""
+        now: set[tuple] = set()
+        steps, n = path.shape[:2]
+        if n <= DENSE_NEIGHBOUR_LIMIT:
+            delta = path[:, None, :, :2] - path[:, :, None, :2]
+            close = (np.einsum("sijk,sijk->sij", delta, delta) < (2.0 * self.radius) ** 2)
+            for i, j in np.argwhere(np.triu(close.any(axis=0), 1)):
+                now.add(("robot", self.ids[i], self.ids[j]))
+        else:
+            for poses in path:
+                for i, j in close_pairs(poses[:, :2], 2.0 * self.radius):
+                    now.add(("robot", self.ids[i], self.ids[j]))
+        if len(self.obstacles):
+            clearance = self.obstacles.clearance(path[..., :2].reshape(-1, 2))
+            hit = (clearance.reshape(steps, n, -1) < self.radius).any(axis=0)
+            for i, k in np.argwhere(hit):
+                now.add(("obstacle", self.ids[i], int(k)))
+        events = []
+        for kind, a, b in sorted(now - self._active):
+            detail = {"with_robot": b} if kind == "robot" else {"obstacle": b}
+            events.append(Event(t_end, "collision", a, detail))
+        self.count += len(events)
+        self._active = now
+        return events
