@@ -231,6 +231,15 @@ def test_duplication_fraction():
     assert sum(a[0] != b[0] for a, b in doubled) > 0.99 * len(doubled)  # own delays
 
 
+def test_duplicate_then_loss_counts_copies_like_netem():
+    # netem: copies = 1 + duplicated - lost; the clone then meets the loss model again.
+    # With duplicate = 1 and loss p: two copies with (1 - p)^2, one otherwise, never none.
+    n, p = 20_000, 0.3
+    copies = np.array([len(d) for d in offer_many(make_link({"duplicate": 1.0, "loss": p}), n)])
+    assert copies.min() == 1
+    assert abs((copies == 2).mean() - (1 - p) ** 2) < binomial_tolerance((1 - p) ** 2, n)
+
+
 def delivery_order(deliveries: list) -> list[int]:
     """Offer indexes in the order a LinkQueue releases them."""
     queue: LinkQueue[int] = LinkQueue()
@@ -344,15 +353,17 @@ def test_same_seed_same_decisions():
 
 
 def test_perfect_link_fast_path_draws_nothing():
-    rng = np.random.default_rng(1)
-    before = rng.bit_generator.state
-    link = Link(LinkParams.perfect(), rng)
-    payload = b"abc"
-    for k in range(1000):
-        ((at, received),) = link.offer(payload, k * 0.1, distance=1e9)
-        assert at == k * 0.1 and received is payload
-    assert rng.bit_generator.state == before
-    assert link.received == 1000 and link.dropped == 0
+    # A Gilbert-Elliott chain that can never lose is perfect too, and is not even stepped.
+    for params in (LinkParams.perfect(), LinkParams(loss_model="gemodel")):
+        rng = np.random.default_rng(1)
+        before = rng.bit_generator.state
+        link = Link(params, rng)
+        payload = b"abc"
+        for k in range(1000):
+            ((at, received),) = link.offer(payload, k * 0.1, distance=1e9)
+            assert at == k * 0.1 and received is payload
+        assert rng.bit_generator.state == before
+        assert link.received == 1000 and link.dropped == 0
     assert parse_links(None).is_perfect and LinkParams().is_perfect
 
 

@@ -20,6 +20,7 @@ carry no access_control section at all.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import queue
@@ -46,7 +47,7 @@ ROUTER_TLS = DEPLOY / "zenoh" / "router-tls.json5"
 CLIENT_TLS = DEPLOY / "zenoh" / "client-tls.json5"
 FLEET = "paper"
 ROOT = f"zf/{FLEET}"
-ROBOT_IDS = (1, 2, 3, 4)  # the robots of the shipped router-tls.json5 and of compose.yaml
+ROBOT_IDS = (0, 1, 2, 3)  # the robots of configs/paper_fig5.toml, router-tls.json5, compose.yaml
 TIMEOUT = 10.0  # seconds to wait for a message that must arrive
 QUIET = 0.5  # seconds to wait, *after* a later message arrived, for one that must not
 
@@ -304,13 +305,8 @@ def test_acl_table() -> None:
                     for name in names:
                         puts.setdefault(name, set()).update(rule["key_exprs"])
     expected = {
-        "world": {
-            f"{ROOT}/robot/*/sense",
-            f"{ROOT}/world/truth",
-            f"{ROOT}/world/obstacles",
-            f"{ROOT}/world/events",
-        },
-        "operator": {f"{ROOT}/control/impair"},
+        "world": {f"{ROOT}/robot/*/sense", f"{ROOT}/world/*"},
+        "operator": {f"{ROOT}/control/*"},
     }
     for k in ROBOT_IDS:
         expected[f"robot-{k}"] = {f"{ROOT}/robot/{k}/{leaf}" for leaf in ("state", "cmd", "links")}
@@ -440,32 +436,36 @@ def test_liveliness_through_the_router(fleet: Fleet) -> None:
             alive.set()
 
     with session(client_config(fleet, "world")) as world, session(
-        client_config(fleet, "robot-4")
-    ) as robot4:
+        client_config(fleet, "robot-3")
+    ) as robot3:
         sub = world.liveliness().declare_subscriber(f"{ROOT}/alive/**", on_token)
         try:
-            token = robot4.liveliness().declare_token(f"{ROOT}/alive/robot/4")
+            token = robot3.liveliness().declare_token(f"{ROOT}/alive/robot/3")
             try:
-                assert alive.wait(TIMEOUT), "robot-4's liveliness token did not reach the world"
+                assert alive.wait(TIMEOUT), "robot-3's liveliness token did not reach the world"
                 replies = list(world.liveliness().get(f"{ROOT}/alive/**", timeout=TIMEOUT))
                 keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
-                assert f"{ROOT}/alive/robot/4" in keys
+                assert f"{ROOT}/alive/robot/3" in keys
             finally:
                 token.undeclare()
         finally:
             sub.undeclare()
-    assert seen[0] == f"{ROOT}/alive/robot/4"
+    assert seen[0] == f"{ROOT}/alive/robot/3"
 
 
 # ------------------------------------------------------------- the system, end to end
 
 
-def _cli_available() -> bool:
+def _system_available() -> bool:
+    """zformation's CLI and its world/robot processes exist (zformation/nodes/)."""
     try:
         from zformation.cli import build_parser  # noqa: F401
     except ImportError:
         return False
-    return True
+    return all(
+        importlib.util.find_spec(f"zformation.nodes.{name}") is not None
+        for name in ("world", "robot")
+    )
 
 
 SYSTEM_CONFIG = REPO / "configs" / "paper_fig5.toml"
@@ -473,8 +473,8 @@ SYSTEM_CONFIG = REPO / "configs" / "paper_fig5.toml"
 
 @needs_openssl
 @pytest.mark.skipif(
-    not (_cli_available() and SYSTEM_CONFIG.exists()),
-    reason="needs zformation.cli and configs/paper_fig5.toml",
+    not (_system_available() and SYSTEM_CONFIG.exists()),
+    reason="needs zformation.cli, zformation.nodes.{world,robot} and configs/paper_fig5.toml",
 )
 def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
     """zformation router/world/robot 1..4 over mutual TLS + ACL: all their traffic flows.
@@ -518,12 +518,14 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
         watcher_config = client_config(fleet, "recorder")
         watcher_config.insert_json5("connect/timeout_ms", "20000")
         with session(watcher_config) as watcher, subscribed(watcher, f"{ROOT}/**") as inbox:
-            ok = inbox.wait_for(lambda s: wanted <= {key for key, _ in s}, 20.0)
+            deadline = time.monotonic() + 20.0
+            ok = exited = False
+            while not (ok or exited) and time.monotonic() < deadline:
+                ok = inbox.wait_for(lambda s: wanted <= {key for key, _ in s}, 0.25)
+                exited = any(p.poll() is not None for p in procs.values())
             got = {key for key, _ in inbox.samples}
-        exited = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-        assert ok, (
-            f"missing keys {sorted(wanted - got)}; exited early: {exited}; logs in {tmp_path}"
-        )
+        early = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
+        assert ok, f"missing keys {sorted(wanted - got)}; exited: {early}; logs in {tmp_path}"
     finally:
         for proc in procs.values():
             if proc.poll() is None:

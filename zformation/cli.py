@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--expect-recorder", action="store_true",
+                   help="wait for a recorder before the first tick")
 
     p = sub.add_parser("robot", help="one robot process")
     _config_args(p)
@@ -131,7 +133,99 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot}
+def _net_options(args: argparse.Namespace):
+    from zformation.net.zenoh_session import NetOptions
+
+    return NetOptions(connect=tuple(args.connect), listen=tuple(args.listen),
+                      mode=getattr(args, "mode", None), zenoh_config=args.zenoh_config)
+
+
+def _config_passthrough(args: argparse.Namespace) -> list[str]:
+    out = [args.config]
+    for item in args.overrides:
+        out += ["--set", item]
+    return out
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.nodes.common import open_bus, stop_event
+    from zformation.nodes.world import WorldNode
+
+    config = load_config(args.config, args.overrides)
+    stop = stop_event()
+    with open_bus(config, _net_options(args), "world") as bus:
+        return WorldNode(config, bus, args.clock, stop, args.expect_recorder).run()
+
+
+def cmd_robot(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.nodes.common import open_bus, stop_event
+    from zformation.nodes.robot import RobotNode
+
+    config = load_config(args.config, args.overrides)
+    if args.id not in config.ids:
+        raise ConfigError("--id", f"robot {args.id} is not in the fleet {list(config.ids)}",
+                          args.config)
+    stop = stop_event()
+    with open_bus(config, _net_options(args), "robot") as bus:
+        return RobotNode(config, args.id, bus, stop).run()
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.nodes.common import open_bus, stop_event
+    from zformation.nodes.recorder import RecorderNode
+
+    config = load_config(args.config, args.overrides)
+    stop = stop_event()
+    with open_bus(config, _net_options(args), "recorder") as bus:
+        return RecorderNode(config, bus, Path(args.out), stop).run()
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from zformation.analysis.metrics import compute_metrics, format_summary
+    from zformation.config import load_config
+    from zformation.nodes.common import stop_event
+    from zformation.nodes.launch import Launcher
+    from zformation.runlog import read_run_log
+
+    config = load_config(args.config, args.overrides)
+    out = Path(args.out) if args.out else default_run_path(config.scenario.name)
+    stop = stop_event()
+    started = time.monotonic()
+    code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
+                    stop).run()
+    if not out.exists():
+        print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
+        return code or 1
+    print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
+    log = read_run_log(out)
+    print(format_summary(compute_metrics(log)))
+    from zformation.analysis.plots import plot_run
+
+    print(f"figure: {plot_run(log, args.plot or out.with_suffix('.png'))}")
+    return code
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from zformation.config import NetworkConfig
+    from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+    from zformation.nodes.common import say, stop_event
+
+    options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
+    stop = stop_event()
+    with Bus(zenoh_config(NetworkConfig(), options, "router")):
+        say("router", f"Zenoh router listening on "
+                      f"{', '.join(args.listen or NetworkConfig().world_listen)}")
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
+            "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch,
+            "router": cmd_router}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, RunLogError) as exc:
         print(f"zformation {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except ConnectionError as exc:
+        print(f"zformation {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

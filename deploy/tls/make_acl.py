@@ -12,9 +12,9 @@ subjects), so this script writes one subject and one rule per robot.  Policy
 * everyone (any valid certificate) may declare subscribers on ``zf/FLEET/**``, declare
   liveliness tokens and liveliness subscribers on ``zf/FLEET/alive/**`` and query them,
   and receive every publication under ``zf/FLEET/**`` (router egress);
-* ``world`` may put ``robot/*/sense``, ``world/truth``, ``world/obstacles``, ``world/events``;
+* ``world`` may put ``robot/*/sense`` and ``world/*`` (truth, obstacles, events, clock);
 * ``robot-k`` may put ``robot/k/state``, ``robot/k/cmd``, ``robot/k/links``;
-* ``operator`` may put ``control/impair``;
+* ``operator`` may put ``control/*`` (impair, stop);
 * ``recorder`` only subscribes: no put rule names it;
 * anything else (queries, deletes, other keys, other prefixes) is denied.
 
@@ -64,14 +64,9 @@ def access_control(fleet: str, robot_ids: list[int]) -> dict:
             "world-put",
             ["put"],
             ["ingress"],
-            [
-                f"{root}/robot/*/sense",
-                f"{root}/world/truth",
-                f"{root}/world/obstacles",
-                f"{root}/world/events",
-            ],
+            [f"{root}/robot/*/sense", f"{root}/world/*"],
         ),
-        _rule("operator-put", ["put"], ["ingress"], [f"{root}/control/impair"]),
+        _rule("operator-put", ["put"], ["ingress"], [f"{root}/control/*"]),
     ]
     subjects: list[dict] = [
         {"id": "anyone"},
@@ -138,7 +133,7 @@ def render(fleet: str, robot_ids: list[int], tls_dir: str, listen: str) -> str:
         fleet=fleet,
         ids=", ".join(str(k) for k in robot_ids) or "none",
         n=len(robot_ids),
-        first=f" --first-id {robot_ids[0]}" if robot_ids and robot_ids[0] != 1 else "",
+        first=f" --first-id {robot_ids[0]}" if robot_ids and robot_ids[0] != 0 else "",
         tls_dir=tls_dir,
         listen=listen,
     )
@@ -150,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("fleet", help="fleet name: keys are zf/FLEET/...")
     parser.add_argument("n", type=int, help="number of robots")
-    parser.add_argument("--first-id", type=int, default=1, help="id of the first robot (default 1)")
+    parser.add_argument(
+        "--first-id", type=int, default=0, help="id of the first robot (default 0, as in configs/)"
+    )
     parser.add_argument(
         "--tls-dir",
         default="/etc/zformation/tls",

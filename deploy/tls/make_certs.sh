@@ -7,7 +7,7 @@
 #   ROUTER_HOST  DNS name (or IP address) by which the machines reach the router;
 #                put in the router certificate's subjectAltName beside localhost and
 #                127.0.0.1. Default: router (the compose service name).
-#   ROBOT_ID...  the robots to issue a certificate for. Default: 1 2 3 4.
+#   ROBOT_ID...  the robots to issue a certificate for. Default: 0 1 2 3 (the ids of configs/).
 #
 # Files made (PEM, keys are PKCS#8 EC P-256, mode 600):
 #   ca.crt  ca.key                the fleet's certificate authority (kept if already there,
@@ -15,7 +15,7 @@
 #   router.crt  router.key        serverAuth+clientAuth, SAN DNS:localhost, IP:127.0.0.1, ROUTER_HOST
 #   world.crt  world.key          clientAuth, CN=world
 #   recorder.crt  recorder.key    clientAuth, CN=recorder
-#   operator.crt  operator.key    clientAuth, CN=operator (may put control/impair)
+#   operator.crt  operator.key    clientAuth, CN=operator (may put control/*: impair, stop)
 #   robot-<id>.crt  robot-<id>.key  clientAuth, CN=robot-<id>
 #
 # The router's access control matches these common names (deploy/tls/make_acl.py), so
@@ -36,7 +36,7 @@ out="$1"
 router_host="${2:-router}"
 shift $(( $# >= 2 ? 2 : 1 ))
 robots=("$@")
-if [[ ${#robots[@]} -eq 0 ]]; then robots=(1 2 3 4); fi
+if [[ ${#robots[@]} -eq 0 ]]; then robots=(0 1 2 3); fi
 days="${DAYS:-365}"
 ca_days="${CA_DAYS:-3650}"
 

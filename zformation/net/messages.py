@@ -113,16 +113,25 @@ class Sense:
     t: float
     pose: tuple[float, float, float]
     obstacles: tuple[Obstacle, ...]
+    clock: str = "lockstep"
+    members: tuple[int, ...] = ()  # lockstep: the robots taking part in this tick
 
     def encode(self) -> bytes:
         return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
-                     "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles]})
+                     "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles],
+                     "clock": self.clock, "members": list(self.members)})
 
     @classmethod
     def decode(cls, data: bytes) -> Sense:
         o = unpack(data)
+        clock, members = o.get("clock"), o.get("members")
+        if clock not in ("lockstep", "realtime"):
+            raise MessageError("bad_field", "clock")
+        if not isinstance(members, list) or len(members) > MAX_ROBOTS or not all(
+                isinstance(m, int) and not isinstance(m, bool) and m >= 0 for m in members):
+            raise MessageError("bad_field", "members")
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
-                   _vector(o.get("pose"), 3, "pose"), _obstacles(o))
+                   _vector(o.get("pose"), 3, "pose"), _obstacles(o), clock, tuple(members))
 
 
 @dataclass(frozen=True)

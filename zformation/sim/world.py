@@ -15,7 +15,7 @@ from zformation.control.unicycle import integrate_arc, integrate_rk4, wrap_angle
 
 
 @dataclass(frozen=True)
-class Sense:
+class Reading:
     """What robot i perceives: its estimated pose and the obstacles within sensor range."""
 
     pose: np.ndarray  # (3,)
@@ -47,7 +47,7 @@ class World:
             return np.zeros((len(self.ids), 0), dtype=bool)
         return self.obstacles.clearance(self.poses[:, :2]) < self.config.world.sensor_range
 
-    def sense(self) -> list[Sense]:
+    def sense(self) -> list[Reading]:
         """Every robot's sense at the current time (seeded noise when configured)."""
         visible = self.visible()
         w = self.config.world
@@ -60,7 +60,7 @@ class World:
             seen = tuple(self.config.obstacles[k] for k in np.flatnonzero(visible[i]))
             if self._noisy_obstacles:
                 seen = tuple(perturb_obstacle(o, self._rng, w.obstacle_noise) for o in seen)
-            out.append(Sense(poses[i], seen, visible[i]))
+            out.append(Reading(poses[i], seen, visible[i]))
         return out
 
     def advance(self, duration: float, steps: int) -> np.ndarray:

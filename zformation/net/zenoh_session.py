@@ -1,0 +1,129 @@
+"""The only module that imports zenoh: sessions, publishers, subscribers, liveliness.
+
+Callbacks run on Zenoh's threads; nodes hand them a thread-safe sink (a queue's put) and
+do their work on their own thread. Everything declared is undeclared on close (a
+session left with callback subscribers can hang the interpreter at exit).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from zformation.config import NetworkConfig, check_endpoint
+from zformation.errors import ConfigError
+
+PEER_LISTEN = ("tcp/127.0.0.1:0",)
+
+
+@dataclass(frozen=True)
+class NetOptions:
+    """Command-line network options; they override the config's [network] section."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str | None = None
+    zenoh_config: str | None = None
+
+
+def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zenoh.Config:
+    """A Zenoh config for `role` ("world", "router" or any other node).
+
+    Default on one machine: the world listens on network.world_listen, the others connect
+    there, and peers also listen on loopback so that robots exchange states directly.
+    Multicast scouting is off unless a given Zenoh config file turns it on.
+    """
+    for key, values in (("--connect", options.connect), ("--listen", options.listen)):
+        for value in values:
+            check_endpoint(value, key)
+    path = options.zenoh_config or network.zenoh_config
+    if path:
+        try:
+            config = zenoh.Config.from_file(path)
+        except Exception as exc:  # zenoh reports file and syntax errors as ZError
+            raise ConfigError("network.zenoh_config", f"cannot load {path}: {exc}") from None
+    else:
+        config = zenoh.Config()
+        config.insert_json5("scouting/multicast/enabled", "false")
+    mode = "router" if role == "router" else (options.mode or network.mode)
+    config.insert_json5("mode", json.dumps(mode))
+    listen = options.listen or network.listen
+    connect = options.connect or network.connect
+    if role in ("world", "router"):
+        listen = listen or network.world_listen
+    else:
+        connect = connect or network.world_listen
+        if mode == "peer" and not listen and not path:
+            listen = PEER_LISTEN
+    if listen:
+        config.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return config
+
+
+Sink = Callable[[str, bytes], None]
+LivenessSink = Callable[[str, bool], None]
+
+
+class Bus:
+    """One Zenoh session of a node; a context manager that undeclares everything on exit."""
+
+    def __init__(self, config: zenoh.Config):
+        try:
+            self._session = zenoh.open(config)
+        except Exception as exc:
+            raise ConnectionError(f"cannot open a Zenoh session: {exc}") from None
+        self._declared: list = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def put(self, key: str, payload: bytes, reliable_block: bool = True) -> None:
+        """Publish on `key`; publishers are declared once per key."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            congestion = (zenoh.CongestionControl.BLOCK if reliable_block
+                          else zenoh.CongestionControl.DROP)
+            pub = self._session.declare_publisher(key, congestion_control=congestion,
+                                                  reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, key_expr: str, sink: Sink) -> None:
+        """Call sink(key, payload) for every sample on `key_expr` (on a Zenoh thread)."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            sink(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._declared.append(self._session.declare_subscriber(key_expr, on_sample))
+
+    def token(self, key: str) -> None:
+        """Declare a liveliness token: others see `key` alive until this session ends."""
+        self._declared.append(self._session.liveliness().declare_token(key))
+
+    def watch_liveliness(self, key_expr: str, sink: LivenessSink) -> None:
+        """Call sink(key, alive) for tokens already alive and for every later change."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            sink(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(
+            self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True))
+
+    def close(self) -> None:
+        for item in reversed(self._declared):
+            with contextlib.suppress(Exception):  # already gone with a failed session
+                item.undeclare()
+        for pub in self._publishers.values():
+            with contextlib.suppress(Exception):
+                pub.undeclare()
+        self._declared.clear()
+        self._publishers.clear()
+        self._session.close()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,100 @@
+"""What every process shares: an inbox fed by Zenoh callbacks, stop signals, counters."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from zformation.config import Config
+from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+
+
+@dataclass(frozen=True)
+class Item:
+    """One thing that reached a node: a sample (key, payload) or a liveliness change."""
+
+    key: str
+    payload: bytes = b""
+    alive: bool | None = None  # set for liveliness changes
+
+
+class Inbox:
+    """A thread-safe queue that Zenoh callbacks fill and the node's own thread drains."""
+
+    def __init__(self) -> None:
+        self._queue: queue.Queue[Item] = queue.Queue()
+
+    def sample(self, key: str, payload: bytes) -> None:
+        self._queue.put(Item(key, payload))
+
+    def liveliness(self, key: str, alive: bool) -> None:
+        self._queue.put(Item(key, alive=alive))
+
+    def get(self, timeout: float) -> Item | None:
+        try:
+            return self._queue.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> Item | None:
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class Rejections:
+    """Malformed or unexpected messages, counted by reason and dropped."""
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+
+    def add(self, reason: str) -> None:
+        self.counts[reason] += 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def to_dict(self) -> dict[str, int]:
+        return dict(sorted(self.counts.items()))
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so that a node can finish cleanly."""
+    event = threading.Event()
+
+    def handler(signum, frame) -> None:
+        event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return event
+
+
+def say(role: str, message: str) -> None:
+    """One status line on stderr, prefixed with the process's role and pid."""
+    print(f"[{role} {os.getpid()}] {message}", file=sys.stderr, flush=True)
+
+
+def open_bus(config: Config, options: NetOptions, role: str) -> Bus:
+    return Bus(zenoh_config(config.network, options, role))
+
+
+class Deadline:
+    """Monotonic-clock helper: seconds left until a moment."""
+
+    def __init__(self, seconds: float):
+        self.at = time.monotonic() + seconds
+
+    def left(self) -> float:
+        return self.at - time.monotonic()
+
+    def passed(self) -> bool:
+        return self.left() <= 0.0

@@ -1,0 +1,161 @@
+"""`zformation launch`: the main job, as separate OS processes.
+
+Starts the world, waits for its listener, then the recorder and one process per robot;
+shows progress (simulated time, robots alive); stops everything cleanly at the end or
+on Ctrl-C/SIGTERM (the recorder last, so that the file is finalised); then prints the
+analysis summary and writes the figure.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from zformation.config import Config
+from zformation.net import keys
+from zformation.net.messages import MessageError, Truth
+from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+from zformation.nodes.common import Deadline, Inbox, say
+
+STOP_TIMEOUT = 10.0  # s for a process to exit on its own before it is sent SIGTERM
+
+
+@dataclass
+class Child:
+    role: str
+    process: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+
+def _endpoint_ready(endpoint: str, timeout: float) -> bool:
+    """Wait until a tcp/tls endpoint accepts connections (other protocols: assume yes)."""
+    proto, _, address = endpoint.partition("/")
+    if proto not in ("tcp", "tls"):
+        return True
+    host, _, port = address.rpartition(":")
+    deadline = Deadline(timeout)
+    while not deadline.passed():
+        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"),
+                                                                     int(port)), 0.2):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+class Launcher:
+    def __init__(self, config: Config, config_args: list[str], options: NetOptions, out: Path,
+                 clock: str, stop: threading.Event):
+        self.config, self.config_args, self.options = config, config_args, options
+        self.out, self.clock, self.stop = out, clock, stop
+        self.children: list[Child] = []
+        self.inbox = Inbox()
+
+    def _net_args(self) -> list[str]:
+        args = []
+        for e in self.options.connect:
+            args += ["--connect", e]
+        if self.options.mode:
+            args += ["--mode", self.options.mode]
+        if self.options.zenoh_config:
+            args += ["--zenoh-config", self.options.zenoh_config]
+        return args
+
+    def spawn(self, role: str, args: list[str]) -> Child:
+        cmd = [sys.executable, "-m", "zformation", *args, *self.config_args, *self._net_args()]
+        child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
+                                             start_new_session=True))
+        self.children.append(child)
+        say("launch", f"started {role}: pid {child.pid}")
+        return child
+
+    def run(self) -> int:
+        world_args = ["world", "--clock", self.clock, "--expect-recorder"]
+        for e in self.options.listen:
+            world_args += ["--listen", e]
+        world = self.spawn("world", world_args)
+        endpoint = (self.options.listen or self.config.network.world_listen)[0]
+        if not _endpoint_ready(endpoint, 15.0):
+            say("launch", f"the world does not listen on {endpoint}")
+            self.shutdown()
+            return 1
+        self.spawn("recorder", ["record", "--out", str(self.out)])
+        for rid in self.config.ids:
+            self.spawn(f"robot {rid}", ["robot", "--id", str(rid)])
+        with Bus(zenoh_config(self.config.network, self.options, "launch")) as bus:
+            fleet = self.config.scenario.name
+            bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
+            bus.watch_liveliness(f"zf/{fleet}/alive/robot/*", self.inbox.liveliness)
+            code = self.supervise(world)
+        self.shutdown()
+        return code
+
+    def supervise(self, world: Child) -> int:
+        alive: set[str] = set()
+        t_sim = 0.0
+        report = Deadline(0.0)
+        interactive = sys.stderr.isatty()
+        duration = self.config.scenario.duration
+        n = len(self.config.ids)
+        while world.process.poll() is None:
+            if self.stop.is_set():
+                say("launch", "interrupted: stopping every process")
+                return 130
+            item = self.inbox.get(0.2)
+            while item is not None:
+                if item.alive is not None:
+                    (alive.add if item.alive else alive.discard)(item.key)
+                else:
+                    with contextlib.suppress(MessageError):
+                        t_sim = max(t_sim, Truth.decode(item.payload).t)
+                item = self.inbox.get_nowait()
+            if report.passed():
+                line = f"t = {t_sim:6.2f} / {duration:g} s   robots alive {len(alive)}/{n}"
+                if interactive:
+                    print(f"\r{line}", end="", file=sys.stderr, flush=True)
+                else:
+                    say("launch", line)
+                report = Deadline(0.5 if interactive else 5.0)
+        if interactive:
+            print(file=sys.stderr)
+        if world.process.returncode != 0:
+            say("launch", f"the world exited with status {world.process.returncode}")
+            return 1
+        return 0
+
+    def shutdown(self) -> None:
+        """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last."""
+        recorder = [c for c in self.children if c.role == "recorder"]
+        others = [c for c in self.children if c.role != "recorder"]
+        for group in (others, recorder):
+            if self.stop.is_set():
+                for c in group:
+                    _signal(c, signal.SIGTERM)
+            deadline = Deadline(STOP_TIMEOUT)
+            for c in group:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.process.wait(max(0.1, deadline.left()))
+            for c in group:
+                if c.process.poll() is None:
+                    _signal(c, signal.SIGTERM)
+                    try:
+                        c.process.wait(STOP_TIMEOUT)
+                    except subprocess.TimeoutExpired:
+                        say("launch", f"{c.role} (pid {c.pid}) does not stop: killing it")
+                        _signal(c, signal.SIGKILL)
+                        c.process.wait()
+
+
+def _signal(child: Child, signum: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(child.pid, signum)

@@ -1,0 +1,237 @@
+"""`zformation world`: owns the truth, senses for each robot, applies commands (ZOH).
+
+Lockstep: tick k is published (truth, then each member's sense), and the world advances
+only when every member still alive has sent its command for k. Real time: physics at the
+world rate on the monotonic clock, sense at the control rate, commands applied when
+they arrive, and a watchdog that stops a robot whose commands stop coming.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from zformation.config import Config
+from zformation.net import keys
+from zformation.net.messages import (
+    Command,
+    Event,
+    MessageError,
+    Sense,
+    Truth,
+    encode_obstacles,
+)
+from zformation.net.zenoh_session import Bus
+from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say
+from zformation.sim.collisions import CollisionMonitor
+from zformation.sim.world import World
+
+RESEND_AFTER = 0.25  # s without a command in lockstep before the sense is sent again
+END_GRACE = 0.3  # s between the "end" event and closing the session
+
+
+class WorldNode:
+    def __init__(self, config: Config, bus: Bus, clock: str, stop: threading.Event,
+                 expect_recorder: bool = False):
+        self.config, self.bus, self.clock, self.stop = config, bus, clock, stop
+        self.expect_recorder = expect_recorder
+        self.fleet = config.scenario.name
+        rng = np.random.default_rng(np.random.SeedSequence(config.scenario.seed).spawn(1)[0])
+        self.world = World(config, rng)
+        self.monitor = CollisionMonitor(config, self.world.obstacles)
+        self.dt = 1.0 / config.control.rate
+        self.inbox = Inbox()
+        self.rejected = Rejections()
+        self.alive: set[int] = set()
+        self.recorder_alive = False
+        self.commands: dict[int, Command] = {}  # lockstep: commands of the current tick
+        self.last_command_at: dict[int, float] = {}  # real time: monotonic arrival times
+        self.stopped_by_watchdog: set[int] = set()
+        self.tick = 0
+
+    # -- wiring ---------------------------------------------------------------------------
+    def start(self) -> None:
+        self.bus.subscribe(f"zf/{self.fleet}/robot/*/cmd", self.inbox.sample)
+        self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
+        self.bus.token(keys.alive_key(self.fleet, "world"))
+
+    def publish_event(self, kind: str, robot_id: int | None = None, **detail) -> None:
+        self.bus.put(keys.world_key(self.fleet, "events"),
+                     Event(self.world.t, kind, robot_id, detail).encode())
+
+    def handle(self, item: Item) -> None:
+        if item.alive is not None:
+            self._liveliness(item.key, item.alive)
+            return
+        parsed = keys.parse_robot_key(item.key)
+        try:
+            cmd = Command.decode(item.payload)
+        except MessageError as exc:
+            self.rejected.add(exc.reason)
+            return
+        if parsed is None or parsed[0] != cmd.id:
+            self.rejected.add("id_mismatch")
+        elif cmd.id not in self.alive:
+            self.rejected.add("not_alive")
+        elif self.clock == "lockstep":
+            if cmd.tick != self.tick:
+                self.rejected.add("wrong_tick")
+            else:
+                self.commands[cmd.id] = cmd
+        else:
+            self._apply(cmd)
+
+    def _liveliness(self, key: str, alive: bool) -> None:
+        parts = key.split("/")
+        if parts[3:4] == ["recorder"]:
+            self.recorder_alive = alive
+            return
+        if parts[3:4] != ["robot"] or len(parts) != 5 or not parts[4].isdigit():
+            return
+        rid = int(parts[4])
+        if rid not in self.config.ids:
+            self.rejected.add("unknown_robot")
+            return
+        if alive and rid not in self.alive:
+            self.alive.add(rid)
+            self.last_command_at[rid] = time.monotonic()
+            say("world", f"robot {rid} joined")
+            self.publish_event("joined", rid)
+        elif not alive and rid in self.alive:
+            self.alive.discard(rid)
+            self.world.inputs[self.world.index(rid)] = 0.0
+            say("world", f"robot {rid} left: stopped")
+            self.publish_event("left", rid)
+
+    def _apply(self, cmd: Command) -> None:
+        self.world.inputs[self.world.index(cmd.id)] = cmd.cmd
+        self.last_command_at[cmd.id] = time.monotonic()
+        self.stopped_by_watchdog.discard(cmd.id)
+
+    def drain(self, until: Deadline, done=None) -> None:
+        """Handle inbox items until the deadline, or until done() becomes true."""
+        while done is None or not done():
+            item = self.inbox.get(until.left()) if not until.passed() else self.inbox.get_nowait()
+            if item is None:
+                return
+            self.handle(item)
+
+    # -- the run --------------------------------------------------------------------------
+    def wait_for_fleet(self) -> bool:
+        """Until every configured robot (and the recorder, if expected) is up."""
+        deadline = Deadline(self.config.runtime.join_timeout)
+        want = set(self.config.ids)
+        while not self.stop.is_set() and not deadline.passed():
+            if self.alive >= want and (self.recorder_alive or not self.expect_recorder):
+                return True
+            self.drain(Deadline(0.05))
+        if self.alive:
+            say("world", f"starting with robots {sorted(self.alive)} of {sorted(want)}")
+            return True
+        return False
+
+    def publish_truth(self) -> None:
+        truth = Truth(self.tick, self.world.t, self.config.ids,
+                      tuple(map(tuple, self.world.poses.tolist())))
+        self.bus.put(keys.world_key(self.fleet, "truth"), truth.encode())
+
+    def sense_messages(self, members: tuple[int, ...]) -> dict[int, bytes]:
+        readings = self.world.sense()
+        out = {}
+        for rid in (members or sorted(self.alive)):
+            r = readings[self.world.index(rid)]
+            out[rid] = Sense(rid, self.tick, self.world.t, tuple(r.pose.tolist()), r.obstacles,
+                             self.clock, members).encode()
+        return out
+
+    def advance(self, duration: float, steps: int) -> None:
+        path = self.world.advance(duration, steps)
+        for event in self.monitor.check(path, self.world.t):
+            self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
+
+    def run(self) -> int:
+        self.start()
+        self.bus.put(keys.world_key(self.fleet, "obstacles"),
+                     encode_obstacles(self.config.obstacles))
+        if not self.wait_for_fleet():
+            say("world", "no robot joined: nothing to run")
+            return 1
+        say("world", f"{self.clock} run of {self.config.scenario.duration:g} s with robots "
+                     f"{sorted(self.alive)}")
+        self.publish_event("start", None, clock=self.clock, robots=sorted(self.alive))
+        finished = self.run_lockstep() if self.clock == "lockstep" else self.run_realtime()
+        self.publish_truth()
+        self.publish_event("end", None, ticks=self.tick, completed=finished,
+                           rejected=self.rejected.to_dict())
+        time.sleep(END_GRACE)  # let the "end" event reach everyone before the token goes
+        say("world", f"{'finished' if finished else 'stopped'} at t = {self.world.t:.2f} s; "
+                     f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
+        return 0
+
+    def run_lockstep(self) -> bool:
+        for tick in range(self.config.ticks):
+            self.tick = tick
+            self.publish_truth()
+            if not self.alive and not self.wait_for_any_robot():
+                return False
+            members = tuple(sorted(self.alive))
+            senses = self.sense_messages(members)
+            self.commands = {}
+            for rid, payload in senses.items():
+                self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
+            resend = Deadline(RESEND_AFTER)
+            while not self.stop.is_set():
+                waiting = self.waiting_for(members)
+                if not waiting:
+                    break
+                if resend.passed():
+                    for rid in waiting:
+                        self.bus.put(keys.robot_key(self.fleet, rid, "sense"), senses[rid])
+                    resend = Deadline(RESEND_AFTER)
+                self.drain(resend, lambda m=members: not self.waiting_for(m))
+            if self.stop.is_set():
+                return False
+            self.world.inputs[:] = 0.0
+            for rid, cmd in self.commands.items():
+                self.world.inputs[self.world.index(rid)] = cmd.cmd
+            self.advance(self.dt, self.config.substeps)
+        self.tick = self.config.ticks
+        return True
+
+    def waiting_for(self, members: tuple[int, ...]) -> list[int]:
+        """Members still alive whose command for this tick has not come."""
+        return [rid for rid in members if rid in self.alive and rid not in self.commands]
+
+    def wait_for_any_robot(self) -> bool:
+        deadline = Deadline(self.config.runtime.join_timeout)
+        while not self.alive and not self.stop.is_set() and not deadline.passed():
+            self.drain(Deadline(0.05))
+        return bool(self.alive)
+
+    def run_realtime(self) -> bool:
+        steps = self.config.substeps
+        dt_physics = self.dt / steps
+        total = self.config.ticks * steps
+        start = time.monotonic()
+        watchdog = self.config.runtime.watchdog
+        for step in range(total):
+            if self.stop.is_set():
+                return False
+            if step % steps == 0:
+                self.tick = step // steps
+                self.publish_truth()
+                for rid, payload in self.sense_messages(()).items():
+                    self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
+            self.drain(Deadline(start + (step + 1) * dt_physics - time.monotonic()))
+            now = time.monotonic()
+            for rid in sorted(self.alive - self.stopped_by_watchdog):
+                if now - self.last_command_at.get(rid, now) > watchdog:
+                    self.world.inputs[self.world.index(rid)] = 0.0
+                    self.stopped_by_watchdog.add(rid)
+                    say("world", f"watchdog: no command from robot {rid} for {watchdog:g} s")
+                    self.publish_event("watchdog", rid, silence=watchdog)
+            self.advance(dt_physics, 1)
+        self.tick = self.config.ticks
+        return True
