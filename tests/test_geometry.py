@@ -45,7 +45,7 @@ def brute_force_distance(p: np.ndarray, boundary: np.ndarray) -> np.ndarray:
 
 def in_l_shape(p: np.ndarray) -> np.ndarray:
     x, y = p[:, 0], p[:, 1]
-    return (((0 < x) & (x < 4) & (0 < y) & (y < 1)) | ((0 < x) & (x < 1) & (0 < y) & (y < 4)))
+    return (((x > 0) & (x < 4) & (y > 0) & (y < 1)) | ((x > 0) & (x < 1) & (y > 0) & (y < 4)))
 
 
 # --- circles -------------------------------------------------------------------------------

@@ -150,7 +150,7 @@ def test_analyze_json_has_the_metrics(run_file):
     result = run_cli("analyze", "--json", str(run_file))
     assert result.returncode == 0, result.stderr
     out = json.loads(result.stdout)
-    assert METRIC_KEYS <= set(out)
+    assert set(out) >= METRIC_KEYS
     assert out["truncated"] is False
     assert out["pairs"] == ["0-1", "0-2", "0-3", "1-2", "1-3", "2-3"]
     assert set(out["final_distances"]) == set(out["pairs"])
@@ -178,7 +178,7 @@ def test_analyze_truncated_multi_chunk_run(long_run_file, tmp_path):
     out = json.loads(result.stdout)
     assert out["truncated"] is True
     assert 0.0 < out["duration"] < 20.0
-    assert METRIC_KEYS <= set(out)
+    assert set(out) >= METRIC_KEYS
 
 
 def test_analyze_truncated_short_run_is_clean(run_file, tmp_path):

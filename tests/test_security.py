@@ -438,7 +438,9 @@ def test_liveliness_through_the_router(fleet: Fleet) -> None:
     with session(client_config(fleet, "world")) as world, session(
         client_config(fleet, "robot-3")
     ) as robot3:
-        sub = world.liveliness().declare_subscriber(f"{ROOT}/alive/**", on_token)
+        # history=True: also report tokens that reached the router before this subscriber
+        # did (without it, declaring right before the token races).
+        sub = world.liveliness().declare_subscriber(f"{ROOT}/alive/**", on_token, history=True)
         try:
             token = robot3.liveliness().declare_token(f"{ROOT}/alive/robot/3")
             try:

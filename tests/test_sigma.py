@@ -131,10 +131,7 @@ def test_sigma_1_odd_and_bounded(s):
 @st.composite
 def alpha_params(draw, equal_ab: bool | None = None):
     a = draw(st.floats(0.1, 5.0))
-    if equal_ab:
-        b = a
-    else:
-        b = a + draw(st.floats(0.0 if equal_ab is None else 1e-3, 5.0))
+    b = a if equal_ab else a + draw(st.floats(0.0 if equal_ab is None else 1e-3, 5.0))
     h = draw(threshold)
     eps = draw(epsilon)
     d = draw(st.floats(0.2, 5.0))
