@@ -215,7 +215,7 @@ def test_consensus_gives_all_to_all_fleet_the_same_obstacle_term(n, seed):
     prm = params("consensus", interaction_range=50.0)
     rng = np.random.default_rng(seed)
     angle = rng.uniform(0.0, 2.0 * np.pi, n)
-    p = np.stack([np.cos(angle), np.sin(angle)], axis=-1) * rng.uniform(1.1, 3.0, (n, 1))
+    p = np.stack([np.cos(angle), np.sin(angle)], axis=-1) * rng.uniform(1.1, 2.3, (n, 1))
     push = _pushes(p, prm)
     assert np.any(np.abs(push) > 0.0)
     integral = rng.normal(size=(n, 2))

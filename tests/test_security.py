@@ -109,8 +109,12 @@ def client_config(
         config.insert_json5("transport/link/tls/connect_private_key", "null")
     else:
         where = cert_dir or fleet.certs
-        config.insert_json5("transport/link/tls/connect_certificate", _json(str(where / f"{cert}.crt")))
-        config.insert_json5("transport/link/tls/connect_private_key", _json(str(where / f"{cert}.key")))
+        config.insert_json5(
+            "transport/link/tls/connect_certificate", _json(str(where / f"{cert}.crt"))
+        )
+        config.insert_json5(
+            "transport/link/tls/connect_private_key", _json(str(where / f"{cert}.key"))
+        )
     return config
 
 
@@ -135,7 +139,9 @@ class Inbox:
             self.samples.append((str(sample.key_expr), sample.payload.to_bytes()))
             self._cond.notify_all()
 
-    def wait_for(self, predicate: Callable[[list[tuple[str, bytes]]], bool], timeout: float) -> bool:
+    def wait_for(
+        self, predicate: Callable[[list[tuple[str, bytes]]], bool], timeout: float
+    ) -> bool:
         with self._cond:
             return self._cond.wait_for(lambda: predicate(self.samples), timeout)
 
@@ -222,9 +228,7 @@ def running_router(config_file: Path, log: Path) -> Iterator[subprocess.Popen[st
         )
         try:
             lines: queue.Queue[str] = queue.Queue()
-            reader = threading.Thread(
-                target=lambda: lines.put(proc.stdout.readline()), daemon=True
-            )
+            reader = threading.Thread(target=lambda: lines.put(proc.stdout.readline()), daemon=True)
             reader.start()
             try:
                 line = lines.get(timeout=TIMEOUT)
@@ -245,9 +249,11 @@ def running_router(config_file: Path, log: Path) -> Iterator[subprocess.Popen[st
                     proc.wait(timeout=5)
 
 
-def router_config_file(certs: Path, endpoint: str, out: Path) -> Path:
+def router_config_file(certs: Path, endpoint: str, out: Path, *, acl: bool = True) -> Path:
     """The shipped router-tls.json5 with this test's certificates and port."""
     config = zenoh.Config.from_file(ROUTER_TLS)
+    if not acl:
+        config.insert_json5("access_control/enabled", "false")
     config.insert_json5("listen/endpoints", _json([endpoint]))
     config.insert_json5("transport/link/tls/root_ca_certificate", _json(str(certs / "ca.crt")))
     config.insert_json5("transport/link/tls/listen_certificate", _json(str(certs / "router.crt")))
@@ -346,9 +352,10 @@ def test_unauthenticated_sessions_cannot_connect(fleet: Fleet, rogue_certs: Path
         "CN=robot-1 from another CA": client_config(fleet, "robot-1", cert_dir=rogue_certs),
     }
     opened: list[str] = []
-    with session(client_config(fleet, "recorder")) as recorder, subscribed(
-        recorder, f"{ROOT}/**"
-    ) as inbox:
+    with (
+        session(client_config(fleet, "recorder")) as recorder,
+        subscribed(recorder, f"{ROOT}/**") as inbox,
+    ):
         for what, config in intruders.items():
             try:
                 intruder = zenoh.open(config)
@@ -370,18 +377,43 @@ def test_unauthenticated_sessions_cannot_connect(fleet: Fleet, rogue_certs: Path
 def test_client_refuses_router_of_another_ca(fleet: Fleet, rogue_certs: Path) -> None:
     """Mutual: a client that trusts only another CA does not accept the fleet's router."""
     with pytest.raises(zenoh.ZError):
-        zenoh.open(client_config(fleet, "robot-1", ca=rogue_certs / "ca.crt", cert_dir=rogue_certs)).close()
+        zenoh.open(
+            client_config(fleet, "robot-1", ca=rogue_certs / "ca.crt", cert_dir=rogue_certs)
+        ).close()
 
 
 @needs_openssl
 def test_robot_cannot_publish_another_robots_command(fleet: Fleet) -> None:
-    with session(client_config(fleet, "world")) as world, subscribed(
-        world, f"{ROOT}/robot/*/cmd"
-    ) as inbox, session(client_config(fleet, "robot-1")) as robot1:
+    with (
+        session(client_config(fleet, "world")) as world,
+        subscribed(world, f"{ROOT}/robot/*/cmd") as inbox,
+        session(client_config(fleet, "robot-1")) as robot1,
+    ):
         sync(robot1, f"{ROOT}/robot/1/cmd", inbox, "r1")  # robot-1 may put its own cmd
         assert_denied_then_allowed(
             robot1, inbox, f"{ROOT}/robot/2/cmd", f"{ROOT}/robot/1/cmd", "r1-cmd2"
         )
+
+
+@needs_openssl
+def test_the_router_acl_is_what_stops_the_forgery(certs: Path, tmp_path: Path) -> None:
+    """Negative control: the same clients through the same router with access_control
+    disabled do deliver the forged command. The clients carry no ACL of their own: in
+    zenoh 1.10.2 the router's interceptors filter its clients' ingress puts."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    config_file = router_config_file(certs, endpoint, tmp_path / "router.json", acl=False)
+    with running_router(config_file, tmp_path / "router.log"):
+        fleet = Fleet(certs=certs, endpoint=endpoint)
+        world_config = client_config(fleet, "world")
+        assert json.loads(world_config.get_json("access_control/enabled")) is False
+        with (
+            session(world_config) as world,
+            subscribed(world, f"{ROOT}/robot/*/cmd") as inbox,
+            session(client_config(fleet, "robot-1")) as robot1,
+        ):
+            sync(robot1, f"{ROOT}/robot/1/cmd", inbox, "noacl")
+            robot1.put(f"{ROOT}/robot/2/cmd", b"forged-noacl")
+            assert inbox.wait_for(lambda s: (f"{ROOT}/robot/2/cmd", b"forged-noacl") in s, TIMEOUT)
 
 
 # (certificate, key it must not put, key it may put) — the rest of the role table.
@@ -400,7 +432,10 @@ ROLE_CASES = [
 
 @needs_openssl
 def test_role_table(fleet: Fleet) -> None:
-    with session(client_config(fleet, "recorder")) as recorder, subscribed(recorder, f"{ROOT}/**") as inbox:
+    with (
+        session(client_config(fleet, "recorder")) as recorder,
+        subscribed(recorder, f"{ROOT}/**") as inbox,
+    ):
         for i, (cert, denied, allowed) in enumerate(ROLE_CASES):
             with session(client_config(fleet, cert)) as s:
                 sync(s, allowed, inbox, f"role{i}")
@@ -409,11 +444,12 @@ def test_role_table(fleet: Fleet) -> None:
 
 @needs_openssl
 def test_recorder_may_only_subscribe(fleet: Fleet) -> None:
-    with session(client_config(fleet, "robot-3")) as robot3, subscribed(
-        robot3, f"{ROOT}/**"
-    ) as inbox, session(client_config(fleet, "recorder")) as recorder, session(
-        client_config(fleet, "world")
-    ) as world:
+    with (
+        session(client_config(fleet, "robot-3")) as robot3,
+        subscribed(robot3, f"{ROOT}/**") as inbox,
+        session(client_config(fleet, "recorder")) as recorder,
+        session(client_config(fleet, "world")) as world,
+    ):
         sync(world, f"{ROOT}/world/events", inbox, "rec")
         recorder.put(f"{ROOT}/world/events", b"from-recorder")
         recorder.put(f"{ROOT}/robot/3/cmd", b"from-recorder")
@@ -435,9 +471,10 @@ def test_liveliness_through_the_router(fleet: Fleet) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
             alive.set()
 
-    with session(client_config(fleet, "world")) as world, session(
-        client_config(fleet, "robot-3")
-    ) as robot3:
+    with (
+        session(client_config(fleet, "world")) as world,
+        session(client_config(fleet, "robot-3")) as robot3,
+    ):
         # history=True: also report tokens that reached the router before this subscriber
         # did (without it, declaring right before the token races).
         sub = world.liveliness().declare_subscriber(f"{ROOT}/alive/**", on_token, history=True)
@@ -496,12 +533,18 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
         return path
 
     zf = [sys.executable, "-m", "zformation"]
-    net = ["--connect", endpoint]
+    net = ["--mode", "client", "--connect", endpoint]
     commands = {
         "router": [*zf, "router", "--listen", endpoint, "--zenoh-config", str(router_file)],
         "world": [
-            *zf, "world", str(SYSTEM_CONFIG), "--clock", "realtime",
-            "--zenoh-config", str(node_config("world")), *net,
+            *zf,
+            "world",
+            str(SYSTEM_CONFIG),
+            "--clock",
+            "realtime",
+            "--zenoh-config",
+            str(node_config("world")),
+            *net,
         ],
     }
     for k in ROBOT_IDS:

@@ -438,19 +438,23 @@ def _network(raw: dict) -> NetworkConfig:
 def _endpoints(t: _Table, key: str, default: tuple[str, ...] = ()) -> tuple[str, ...]:
     values = t.strings(key, default)
     for value in values:
-        check_endpoint(value, t.key(key))
+        check_endpoint(value, t.key(key), listen=key != "connect")
     return values
 
 
-def check_endpoint(value: str, key: str) -> str:
-    """A Zenoh locator `proto/address[:port]`, e.g. `tcp/127.0.0.1:7447`."""
+def check_endpoint(value: str, key: str, listen: bool = False) -> str:
+    """A Zenoh locator `proto/address[:port]`, e.g. `tcp/127.0.0.1:7447`.
+
+    Port 0 (any free port) is allowed only where the endpoint is listened on.
+    """
     proto, _, address = value.partition("/")
     if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not address:
         raise ConfigError(key, f"not a Zenoh endpoint (like tcp/127.0.0.1:7447): {value!r}")
     if proto in ("tcp", "udp", "tls", "quic", "ws"):
         host, sep, port = address.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ConfigError(key, f"endpoint needs host:port with a port in 1..65535: "
+        low = 0 if listen else 1
+        if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
+            raise ConfigError(key, f"endpoint needs host:port with a port in {low}..65535: "
                                    f"{value!r}")
     return value
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Write the Zenoh router configuration of a fleet: mutual TLS plus access control.
 
-    python3 deploy/tls/make_acl.py FLEET N [--first-id K] [--tls-dir DIR] [--listen EP] > router-tls.json5
+    python3 deploy/tls/make_acl.py FLEET N [--first-id K] [--tls-dir DIR] [--listen EP] \
+        > router-tls.json5
 
 Access control is matched on the common name of the certificate each client presented
 (``cert_common_names``, certificates from make_certs.sh).  A Zenoh ACL file cannot say

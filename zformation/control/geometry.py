@@ -85,6 +85,10 @@ def _point_in_polygon(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     return np.count_nonzero(crosses & (x < x_at), axis=1) % 2 == 1
 
 
+PRUNE_ABOVE = 4096  # robot–obstacle pairs above which far pairs are skipped
+FAR = 1e6  # m: where a pruned pair's closest point is put
+
+
 class ObstacleSet:
     """A fixed list of obstacles packed into arrays for vectorised closest points."""
 
@@ -114,9 +118,44 @@ class ObstacleSet:
     def __len__(self) -> int:
         return len(self.obstacles)
 
-    def closest_points(self, p: np.ndarray) -> np.ndarray:
-        """p̂_{i,k} for points p (N, 2) -> (N, K, 2)."""
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """A bounding circle (centre, radius) per obstacle, for pruning far pairs."""
+        if not hasattr(self, "_bound_cache"):
+            centres, radii = [], []
+            for o in self.obstacles:
+                if isinstance(o, Circle):
+                    centres.append(o.center)
+                    radii.append(o.radius)
+                else:
+                    v = np.array([o.start, o.end] if isinstance(o, Segment) else o.vertices)
+                    c = v.mean(axis=0)
+                    centres.append(c)
+                    radii.append(float(np.max(np.linalg.norm(v - c, axis=1))))
+            self._bound_cache = (np.array(centres).reshape(-1, 2), np.array(radii))
+        return self._bound_cache
+
+    def _single(self, k: int) -> ObstacleSet:
+        if not hasattr(self, "_singles"):
+            self._singles = [ObstacleSet([o]) for o in self.obstacles]
+        return self._singles[k]
+
+    def closest_points(self, p: np.ndarray, within: float | None = None) -> np.ndarray:
+        """p̂_{i,k} for points p (N, 2) -> (N, K, 2).
+
+        With `within`, pairs whose obstacle is surely farther than that from p_i get a
+        point FAR away instead (same answer for any test `distance < within`, less work
+        for large fleets).
+        """
         n, k = len(p), len(self.obstacles)
+        if within is not None and n * k > PRUNE_ABOVE:
+            centres, radii = self._bounds()
+            gap = np.linalg.norm(p[:, None, :] - centres[None], axis=-1) - radii[None, :]
+            out = np.repeat(p[:, None, :] + np.array([FAR, 0.0]), k, axis=1)
+            for col in range(k):
+                rows = np.flatnonzero(gap[:, col] < within)
+                if len(rows):
+                    out[rows, col] = self._single(col).closest_points(p[rows])[:, 0]
+            return out
         out = np.zeros((n, k, 2))
         if len(self._circle_index):
             out[:, self._circle_index] = closest_point_on_circles(
@@ -140,7 +179,10 @@ class ObstacleSet:
             res[:, k] = _point_in_polygon(p, v)
         return res
 
-    def clearance(self, p: np.ndarray) -> np.ndarray:
-        """(N, K) signed distance from p_i to obstacle k's boundary: negative inside."""
-        dist = np.linalg.norm(self.closest_points(p) - p[:, None, :], axis=-1)
+    def clearance(self, p: np.ndarray, within: float | None = None) -> np.ndarray:
+        """(N, K) signed distance from p_i to obstacle k's boundary: negative inside.
+
+        With `within`, pairs farther than that may report any distance ≥ `within`.
+        """
+        dist = np.linalg.norm(self.closest_points(p, within) - p[:, None, :], axis=-1)
         return np.where(self.inside(p), -dist, dist)

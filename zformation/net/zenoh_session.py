@@ -39,7 +39,7 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     """
     for key, values in (("--connect", options.connect), ("--listen", options.listen)):
         for value in values:
-            check_endpoint(value, key)
+            check_endpoint(value, key, listen=key == "--listen")
     path = options.zenoh_config or network.zenoh_config
     if path:
         try:

@@ -51,7 +51,7 @@ class _Fleet:
     def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float) -> np.ndarray:
         c = self.config.control
         p = offset_point(poses, c.offset)
-        closest = world.obstacles.closest_points(p)
+        closest = world.obstacles.closest_points(p, c.d_obstacle)
         push = obstacle_push(p, closest, visible, self.params)
         i_idx, j_idx = neighbour_edges(p, c.interaction_range)
         d_alpha = None if self.sigma_d is None else self.sigma_d[i_idx, j_idx]

@@ -51,8 +51,10 @@ class CollisionMonitor:
                 for i, j in close_pairs(poses[:, :2], 2.0 * self.radius):
                     now.add(("robot", self.ids[i], self.ids[j]))
         if len(self.obstacles):
-            clearance = self.obstacles.clearance(path[..., :2].reshape(-1, 2))
-            hit = (clearance.reshape(steps, n, -1) < self.radius).any(axis=0)
+            # large fleets: obstacle contact on the tick's last pose (robots move ~2 cm a tick)
+            frames = path if n <= DENSE_NEIGHBOUR_LIMIT else path[-1:]
+            clearance = self.obstacles.clearance(frames[..., :2].reshape(-1, 2), self.radius)
+            hit = (clearance.reshape(len(frames), n, -1) < self.radius).any(axis=0)
             for i, k in np.argwhere(hit):
                 now.add(("obstacle", self.ids[i], int(k)))
         events = []

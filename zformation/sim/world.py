@@ -45,7 +45,8 @@ class World:
         """(N, K): obstacle k is within sensor range of robot i's centre."""
         if len(self.obstacles) == 0:
             return np.zeros((len(self.ids), 0), dtype=bool)
-        return self.obstacles.clearance(self.poses[:, :2]) < self.config.world.sensor_range
+        sensor_range = self.config.world.sensor_range
+        return self.obstacles.clearance(self.poses[:, :2], sensor_range) < sensor_range
 
     def sense(self) -> list[Reading]:
         """Every robot's sense at the current time (seeded noise when configured)."""
