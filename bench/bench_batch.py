@@ -22,8 +22,9 @@ from pathlib import Path
 def scenario(n: int, duration: float) -> str:
     cols = int(n ** 0.5 + 0.999)
     obstacles = "".join(
-        f'\n[[obstacles]]\ntype = "circle"\ncenter = [{4.0 + 6.0 * (k % 4)}, {-3.0 - 5.0 * (k // 4)}]'
-        f"\nradius = 0.5\n" for k in range(max(1, n // 16)))
+        f'\n[[obstacles]]\ntype = "circle"\n'
+        f"center = [{4.0 + 6.0 * (k % 4)}, {-3.0 - 5.0 * (k // 4)}]\nradius = 0.5\n"
+        for k in range(max(1, n // 16)))
     return f"""
 [scenario]
 name = "bench"
