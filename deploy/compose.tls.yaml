@@ -21,7 +21,7 @@ services:
   recorder:
     command: ["record", "/configs/paper_fig5.toml", "--out", "/data/paper_fig5.mcap",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/recorder.crt:/etc/zformation/tls/node.crt:ro
@@ -30,7 +30,7 @@ services:
   robot0:
     command: ["robot", "/configs/paper_fig5.toml", "--id", "0",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/robot-0.crt:/etc/zformation/tls/node.crt:ro
@@ -39,7 +39,7 @@ services:
   robot1:
     command: ["robot", "/configs/paper_fig5.toml", "--id", "1",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/robot-1.crt:/etc/zformation/tls/node.crt:ro
@@ -48,7 +48,7 @@ services:
   robot2:
     command: ["robot", "/configs/paper_fig5.toml", "--id", "2",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/robot-2.crt:/etc/zformation/tls/node.crt:ro
@@ -57,7 +57,7 @@ services:
   robot3:
     command: ["robot", "/configs/paper_fig5.toml", "--id", "3",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/robot-3.crt:/etc/zformation/tls/node.crt:ro
@@ -66,7 +66,7 @@ services:
   world:
     command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
-              "--connect", "tls/router:7447"]
+              "--mode", "client", "--connect", "tls/router:7447"]
     volumes:
       - *ca
       - ./tls/fleet/world.crt:/etc/zformation/tls/node.crt:ro

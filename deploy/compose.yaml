@@ -33,7 +33,7 @@ services:
     <<: *zformation
     command: ["record", "/configs/paper_fig5.toml", "--out", "/data/paper_fig5.mcap",
               "--zenoh-config", "/etc/zformation/zenoh/recorder.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     volumes:
       - ../configs:/configs:ro
       - ./zenoh:/etc/zformation/zenoh:ro
@@ -44,35 +44,35 @@ services:
     <<: *zformation
     command: ["robot", "/configs/paper_fig5.toml", "--id", "0",
               "--zenoh-config", "/etc/zformation/zenoh/robot.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     depends_on: [router]
 
   robot1:
     <<: *zformation
     command: ["robot", "/configs/paper_fig5.toml", "--id", "1",
               "--zenoh-config", "/etc/zformation/zenoh/robot.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     depends_on: [router]
 
   robot2:
     <<: *zformation
     command: ["robot", "/configs/paper_fig5.toml", "--id", "2",
               "--zenoh-config", "/etc/zformation/zenoh/robot.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     depends_on: [router]
 
   robot3:
     <<: *zformation
     command: ["robot", "/configs/paper_fig5.toml", "--id", "3",
               "--zenoh-config", "/etc/zformation/zenoh/robot.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     depends_on: [router]
 
   world:
     <<: *zformation
     command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime",
               "--zenoh-config", "/etc/zformation/zenoh/world.json5",
-              "--connect", "tcp/router:7447"]
+              "--mode", "client", "--connect", "tcp/router:7447"]
     # Started last, so that the recorder and the robots are there from its first tick.
     depends_on: [router, recorder, robot0, robot1, robot2, robot3]
 

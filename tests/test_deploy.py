@@ -132,6 +132,8 @@ def test_compose_clients_use_the_router(compose: dict) -> None:
         args = service["command"]
         if args[0] in NETWORKED:
             assert option_values(args, "--connect") == [ROUTER_ENDPOINT], name
+            # Clients of the router (which is where access control binds, over TLS).
+            assert option_values(args, "--mode") == ["client"], name
         if args[0] == "robot":
             assert option_values(args, "--id") == [name.removeprefix("robot")], name
     assert compose["services"]["world"]["command"][0] == "world"
@@ -200,6 +202,7 @@ def test_compose_tls_overlay(compose: dict, compose_tls: dict) -> None:
             continue
         assert zenoh_config.endswith("/client-tls.json5")
         assert option_values(args, "--connect") == ["tls/router:7447"], name
+        assert option_values(args, "--mode") == ["client"], name
         certs = {
             PurePosixPath(v.split(":")[1]).name: Path(v.split(":")[0]).name
             for v in service["volumes"]
@@ -302,6 +305,7 @@ def test_systemd_unit_runs_zformation_robot() -> None:
     args = [w.replace("%i", "2") for w in words]
     ns = parse(args)
     assert ns.command == "robot" and ns.id == 2
+    assert option_values(args, "--mode") == ["client"]
     # The default files are the repository's, installed under /etc/zformation.
     (config,) = [a for a in args if a.endswith(".toml")]
     assert (REPO / "configs" / PurePosixPath(config).name).exists()

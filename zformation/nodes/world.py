@@ -50,6 +50,10 @@ class WorldNode:
         self.last_command_at: dict[int, float] = {}  # real time: monotonic arrival times
         self.stopped_by_watchdog: set[int] = set()
         self.tick = 0
+        self.sent_at: dict[int, float] = {}  # real time: tick -> monotonic time of its senses
+        self.latency: list[float] = []  # real time: sense -> command, seconds
+        self.expected = 0  # real time: senses sent, each wanting a command within its period
+        self.on_time = 0  # real time: commands that came before the next tick's sense
 
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -106,8 +110,14 @@ class WorldNode:
             self.publish_event("left", rid)
 
     def _apply(self, cmd: Command) -> None:
+        now = time.monotonic()
+        sent = self.sent_at.get(cmd.tick)
+        if sent is not None:
+            self.latency.append(now - sent)
+            if cmd.tick == self.tick:
+                self.on_time += 1
         self.world.inputs[self.world.index(cmd.id)] = cmd.cmd
-        self.last_command_at[cmd.id] = time.monotonic()
+        self.last_command_at[cmd.id] = now
         self.stopped_by_watchdog.discard(cmd.id)
 
     def drain(self, until: Deadline, done=None) -> None:
@@ -164,11 +174,22 @@ class WorldNode:
         finished = self.run_lockstep() if self.clock == "lockstep" else self.run_realtime()
         self.publish_truth()
         self.publish_event("end", None, ticks=self.tick, completed=finished,
-                           rejected=self.rejected.to_dict())
+                           rejected=self.rejected.to_dict(), **self.timing())
         time.sleep(END_GRACE)  # let the "end" event reach everyone before the token goes
         say("world", f"{'finished' if finished else 'stopped'} at t = {self.world.t:.2f} s; "
                      f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
+
+    def timing(self) -> dict:
+        """Real time: sense → command latency percentiles [s] and missed control periods."""
+        if not self.latency:
+            return {}
+        lat = np.array(self.latency)
+        return {"latency": {"p50": float(np.percentile(lat, 50)),
+                            "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
+                            "count": len(lat)},
+                "commands_expected": self.expected,
+                "missed_periods": self.expected - self.on_time}
 
     def run_lockstep(self) -> bool:
         for tick in range(self.config.ticks):
@@ -222,8 +243,11 @@ class WorldNode:
             if step % steps == 0:
                 self.tick = step // steps
                 self.publish_truth()
+                self.sent_at[self.tick] = time.monotonic()
+                self.sent_at.pop(self.tick - 100, None)
                 for rid, payload in self.sense_messages(()).items():
                     self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
+                    self.expected += 1
             self.drain(Deadline(start + (step + 1) * dt_physics - time.monotonic()))
             now = time.monotonic()
             for rid in sorted(self.alive - self.stopped_by_watchdog):
