@@ -268,9 +268,6 @@ def test_random_fleet_depends_on_seed():
     assert parse_config(raw).robots != parse_config(other).robots
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "config._random_layout compares a new point only with points[-256:], so fleets of more "
-    "than 257 robots get pairs closer than spacing/2 (0.08 m for count=300, seed 3)"))
 def test_large_random_fleet_keeps_min_spacing():
     config = parse_config(_fleet_raw(300, "random"))
     assert len(config.robots) == 300

@@ -387,12 +387,12 @@ def _fleet(raw: dict, seed: int) -> tuple[RobotConfig, ...]:
 def _random_layout(rng: np.random.Generator, count: int, side: float, min_gap: float,
                    origin: np.ndarray) -> np.ndarray:
     """Uniform points in a square, resampled until no two are closer than min_gap."""
-    points: list[np.ndarray] = []
+    points = np.empty((0, 2))
     while len(points) < count:
         q = origin + rng.uniform(0.0, side, size=2)
-        if all(np.linalg.norm(q - p) >= min_gap for p in points[-256:]):
-            points.append(q)
-    return np.array(points)
+        if not len(points) or np.min(np.sum((points - q) ** 2, axis=1)) >= min_gap**2:
+            points = np.vstack([points, q])
+    return points
 
 
 def _obstacles(raw: Any) -> tuple[Obstacle, ...]:

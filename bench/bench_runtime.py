@@ -1,0 +1,194 @@
+"""Benchmark of the distributed runtime, beside a bare Zenoh ping-pong measured in the same run.
+
+* lockstep ticks per second with 4 and 16 robot processes;
+* real time at 20 Hz with 4, 16 and 64 robot processes: sense → command latency (p50, p99,
+  max, measured by the world), missed control periods, CPU and peak memory per process.
+Every run is `zformation launch` on a grid fleet (consensus law) with a free port.
+Usage: python bench/bench_runtime.py [--out bench/results/runtime.json] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+
+PING = r"""
+import sys, time, threading, zenoh
+role, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+c = zenoh.Config()
+c.insert_json5("scouting/multicast/enabled", "false")
+if role == "pong":
+    c.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+else:
+    c.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+s = zenoh.open(c)
+if role == "pong":
+    pub = s.declare_publisher("bench/pong")
+    sub = s.declare_subscriber("bench/ping", lambda x: pub.put(x.payload.to_bytes()))
+    print("ready", flush=True)
+    sys.stdin.readline()
+else:
+    got = threading.Event()
+    pub = s.declare_publisher("bench/ping")
+    sub = s.declare_subscriber("bench/pong", lambda x: got.set())
+    time.sleep(1.0)
+    rtts = []
+    for _ in range(n):
+        got.clear(); t = time.perf_counter(); pub.put(b"x" * 200)
+        if got.wait(2.0):
+            rtts.append(time.perf_counter() - t)
+    rtts.sort()
+    print(rtts[len(rtts) // 2] / 2, rtts[int(len(rtts) * 0.99)] / 2, flush=True)
+sub.undeclare(); pub.undeclare(); s.close()
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ping_pong(n: int = 2000) -> dict:
+    """One-way latency (RTT/2) between two Python processes over Zenoh, p50 and p99."""
+    port = free_port()
+    pong = subprocess.Popen([sys.executable, "-c", PING, "pong", str(port), "0"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        pong.stdout.readline()
+        out = subprocess.check_output([sys.executable, "-c", PING, "ping", str(port), str(n)],
+                                      text=True, timeout=120)
+    finally:
+        pong.communicate("\n", timeout=10)
+    p50, p99 = map(float, out.split())
+    return {"p50": p50, "p99": p99}
+
+
+def scenario(n: int, duration: float, port: int) -> str:
+    return f"""
+[scenario]
+name = "bench"
+duration = {duration}
+[control]
+avoidance = "consensus"
+goal = [30.0, -10.0]
+[world]
+rate = 100.0
+[fleet]
+count = {n}
+layout = "grid"
+spacing = 2.0
+[network]
+world_listen = ["tcp/127.0.0.1:{port}"]
+[runtime]
+join_timeout = 120.0
+"""
+
+
+def _sample(pids: dict[int, str], usage: dict[int, dict], stop: threading.Event) -> None:
+    """CPU seconds and peak RSS of each child, read from /proc until they exit."""
+    tick = os.sysconf("SC_CLK_TCK")
+    while not stop.wait(0.5):
+        for pid in list(pids):
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                rss = int(re.search(r"VmHWM:\s+(\d+)", Path(f"/proc/{pid}/status")
+                                    .read_text()).group(1)) / 1024
+            except (OSError, AttributeError):
+                continue
+            usage[pid] = {"role": pids[pid], "cpu_s": (int(fields[11]) + int(fields[12])) / tick,
+                          "peak_rss_mib": rss}
+
+
+def launch(n: int, clock: str, duration: float) -> dict:
+    port = free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        config = Path(tmp) / "bench.toml"
+        config.write_text(scenario(n, duration, port))
+        out = Path(tmp) / "run.mcap"
+        proc = subprocess.Popen([sys.executable, "-m", "zformation", "launch", str(config),
+                                 "--out", str(out), "--clock", clock],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        pids: dict[int, str] = {}
+        usage: dict[int, dict] = {}
+        stop = threading.Event()
+        sampler = threading.Thread(target=_sample, args=(pids, usage, stop), daemon=True)
+        sampler.start()
+        started = time.monotonic()
+        for line in proc.stderr:
+            m = re.search(r"started (.+): pid (\d+)", line)
+            if m:
+                pids[int(m.group(2))] = m.group(1).split()[0]
+        proc.wait()
+        wall = time.monotonic() - started
+        stop.set()
+        sampler.join()
+        from zformation.runlog import read_raw
+
+        raw = read_raw(out)
+        truth = raw.messages["zf/bench/world/truth"]
+        end = [msgpack.unpackb(d) for _, d in raw.messages["zf/bench/world/events"]]
+        end = [e for e in end if e["kind"] == "end"][-1]["detail"]
+    span = (truth[-1][0] - truth[0][0]) / 1e9
+    by_role: dict[str, list[dict]] = {}
+    for u in usage.values():
+        by_role.setdefault(u["role"], []).append(u)
+    per_role = {role: {"processes": len(us),
+                       "cpu_percent_mean": 100 * sum(u["cpu_s"] for u in us) / len(us) / wall,
+                       "peak_rss_mib_mean": sum(u["peak_rss_mib"] for u in us) / len(us)}
+                for role, us in by_role.items()}
+    row = {"robots": n, "clock": clock, "ticks": len(truth) - 1, "wall_s": wall,
+           "ticks_per_second": (len(truth) - 1) / span, "processes": per_role}
+    if clock == "realtime":
+        row["latency"] = end.get("latency")
+        row["missed_periods"] = end.get("missed_periods")
+        row["commands_expected"] = end.get("commands_expected")
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--out", default="bench/results/runtime.json")
+    parser.add_argument("--quick", action="store_true", help="shorter runs, fewer sizes")
+    args = parser.parse_args()
+    rows = []
+    pp = ping_pong()
+    print(f"bare Zenoh ping-pong, one way: p50 {pp['p50'] * 1e3:.3f} ms, "
+          f"p99 {pp['p99'] * 1e3:.3f} ms", flush=True)
+    lock_sizes = (4,) if args.quick else (4, 16)
+    real_sizes = (4,) if args.quick else (4, 16, 64)
+    for n in lock_sizes:
+        row = launch(n, "lockstep", 30.0)
+        rows.append(row)
+        print(f"lockstep {n:3d} robots: {row['ticks_per_second']:.0f} ticks/s", flush=True)
+    for n in real_sizes:
+        row = launch(n, "realtime", 10.0 if args.quick else 30.0)
+        rows.append(row)
+        lat = row["latency"]
+        print(f"realtime {n:3d} robots: latency p50 {lat['p50'] * 1e3:.2f} ms "
+              f"({lat['p50'] / pp['p50']:.0f}x ping-pong), p99 {lat['p99'] * 1e3:.2f} ms, "
+              f"max {lat['max'] * 1e3:.1f} ms; missed {row['missed_periods']} of "
+              f"{row['commands_expected']} periods; robot CPU "
+              f"{row['processes']['robot']['cpu_percent_mean']:.1f} % and "
+              f"{row['processes']['robot']['peak_rss_mib_mean']:.0f} MiB each", flush=True)
+    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"machine": machine, "ping_pong": pp, "rows": rows},
+                                         indent=2))
+
+
+if __name__ == "__main__":
+    main()
