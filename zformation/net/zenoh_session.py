@@ -87,8 +87,10 @@ class Bus:
         if pub is None:
             congestion = (zenoh.CongestionControl.BLOCK if reliable_block
                           else zenoh.CongestionControl.DROP)
+            # express: sent at once, not batched (control messages are small and urgent)
             pub = self._session.declare_publisher(key, congestion_control=congestion,
-                                                  reliability=zenoh.Reliability.RELIABLE)
+                                                  reliability=zenoh.Reliability.RELIABLE,
+                                                  express=True)
             self._publishers[key] = pub
         pub.put(payload)
 
