@@ -145,6 +145,10 @@ class Inbox:
         with self._cond:
             return self._cond.wait_for(lambda: predicate(self.samples), timeout)
 
+    def keys(self) -> set[str]:
+        with self._cond:
+            return {key for key, _ in self.samples}
+
     def has(self, key: str, payload: bytes) -> bool:
         with self._cond:
             return (key, payload) in self.samples
@@ -375,11 +379,10 @@ def test_unauthenticated_sessions_cannot_connect(fleet: Fleet, rogue_certs: Path
 
 @needs_openssl
 def test_client_refuses_router_of_another_ca(fleet: Fleet, rogue_certs: Path) -> None:
-    """Mutual: a client that trusts only another CA does not accept the fleet's router."""
+    """Mutual: with a valid client certificate but trusting only another CA, a client
+    does not accept the fleet's router."""
     with pytest.raises(zenoh.ZError):
-        zenoh.open(
-            client_config(fleet, "robot-1", ca=rogue_certs / "ca.crt", cert_dir=rogue_certs)
-        ).close()
+        zenoh.open(client_config(fleet, "robot-1", ca=rogue_certs / "ca.crt")).close()
 
 
 @needs_openssl
@@ -516,7 +519,7 @@ SYSTEM_CONFIG = REPO / "configs" / "paper_fig5.toml"
     reason="needs zformation.cli, zformation.nodes.{world,robot} and configs/paper_fig5.toml",
 )
 def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
-    """zformation router/world/robot 1..4 over mutual TLS + ACL: all their traffic flows.
+    """zformation router, world and robots 0..3 over mutual TLS + ACL: their traffic flows.
 
     The processes use the shipped configs with only the certificate paths changed, as a
     deployment would; a recorder-certificate session watches.
@@ -568,9 +571,16 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
             while not (ok or exited) and time.monotonic() < deadline:
                 ok = inbox.wait_for(lambda s: wanted <= {key for key, _ in s}, 0.25)
                 exited = any(p.poll() is not None for p in procs.values())
-            got = {key for key, _ in inbox.samples}
-        early = {n: p.returncode for n, p in procs.items() if p.poll() is not None}
-        assert ok, f"missing keys {sorted(wanted - got)}; exited: {early}; logs in {tmp_path}"
+            got = inbox.keys()
+        if not ok:
+            for log in logs.values():
+                log.flush()
+            early = {
+                name: (proc.returncode, (tmp_path / f"{name}.log").read_text()[-600:])
+                for name, proc in procs.items()
+                if proc.poll() is not None
+            }
+            pytest.fail(f"missing keys {sorted(wanted - got)}; exited early: {early}")
     finally:
         for proc in procs.values():
             if proc.poll() is None:

@@ -49,12 +49,14 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     else:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")
-    mode = "router" if role == "router" else (options.mode or network.mode)
+    file_mode = json.loads(config.get_json("mode")) if path else None
+    mode = "router" if role == "router" else (options.mode or file_mode or network.mode)
     config.insert_json5("mode", json.dumps(mode))
     listen = options.listen or network.listen
     connect = options.connect or network.connect
     if role in ("world", "router"):
-        listen = listen or network.world_listen
+        if not path:  # a Zenoh config file owns its listen endpoints
+            listen = listen or network.world_listen
     else:
         connect = connect or network.world_listen
         if mode == "peer" and not listen and not path:
