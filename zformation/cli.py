@@ -76,6 +76,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
 
+    p = sub.add_parser("impair", help="change link impairments of a running fleet, live")
+    p.add_argument("--fleet", required=True, help="the fleet name (scenario.name)")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--link", action="append", default=[], metavar="FROM-TO",
+                       help="a directed robot link, e.g. 1-2 (repeatable)")
+    which.add_argument("--all", action="store_true", help="every robot-to-robot link")
+    p.add_argument("--clear", action="store_true", help="back to a perfect link first")
+    for key in ("delay", "jitter", "distribution", "loss", "duplicate", "reorder", "corrupt",
+                "range"):
+        p.add_argument(f"--{key}", default=None, help=f"links.{key} (as in [links])")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--mode", choices=("peer", "client"), default="client")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE")
+
     p = sub.add_parser("router", help="a Zenoh router, for deployments across machines")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
@@ -208,6 +222,44 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return code
 
 
+def cmd_impair(args: argparse.Namespace) -> int:
+    import tomllib
+
+    from zformation.config import NetworkConfig
+    from zformation.net import keys
+    from zformation.net.links import LinkParams, apply_change
+    from zformation.net.messages import Impair
+    from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+
+    change: dict = {"clear": True} if args.clear else {}
+    for key in ("delay", "jitter", "distribution", "loss", "duplicate", "reorder", "corrupt",
+                "range"):
+        value = getattr(args, key)
+        if value is not None:
+            try:
+                change[key] = tomllib.loads(f"v = {value}")["v"]
+            except tomllib.TOMLDecodeError:
+                change[key] = value
+    if not change:
+        raise ConfigError("impair", "nothing to change: give --clear or a link option")
+    apply_change(LinkParams(), change)  # validate here, with the same rules as the robots
+    links = None
+    if not args.all:
+        links = []
+        for item in args.link:
+            src, sep, dst = item.partition("-")
+            if not sep or not src.isdigit() or not dst.isdigit() or src == dst:
+                raise ConfigError("--link", f"needs FROM-TO robot ids like 1-2, got {item!r}")
+            links.append([int(src), int(dst)])
+    options = NetOptions(connect=tuple(args.connect), mode=args.mode,
+                         zenoh_config=args.zenoh_config)
+    with Bus(zenoh_config(NetworkConfig(), options, "impair")) as bus:
+        bus.put(keys.control_key(args.fleet, "impair"), Impair(change, links).encode())
+        time.sleep(0.2)  # let the put leave before the session closes
+    print(f"links {links or 'all'} of fleet {args.fleet}: {change}")
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from zformation.config import NetworkConfig
     from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
@@ -225,7 +277,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
             "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch,
-            "router": cmd_router}
+            "router": cmd_router, "impair": cmd_impair}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,6 +34,7 @@ class Metrics:
     barycenter_error: float
     duration: float
     robots: int
+    links: dict[str, dict] | None = None  # "j->i": the last /links diagnostics of that link
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -117,7 +118,21 @@ def compute_metrics(log: RunLog) -> Metrics:
         collisions=collisions,
         barycenter_error=float(np.linalg.norm(barycentre - config.control.final_goal)),
         duration=float(times[-1]),
-        robots=len(ids))
+        robots=len(ids),
+        links=link_diagnostics(log))
+
+
+def link_diagnostics(log: RunLog) -> dict[str, dict] | None:
+    """The last report of every link j → i (cumulative since the start), or None."""
+    out: dict[str, dict] = {}
+    for _, report in log.decoded("/links"):
+        links, receiver = report.get("links"), report.get("id")
+        if not isinstance(links, dict) or not isinstance(receiver, int):
+            continue
+        for sender, stats in links.items():
+            if isinstance(stats, dict):
+                out[f"{sender}->{receiver}"] = stats
+    return dict(sorted(out.items())) or None
 
 
 def _onsets(flags: np.ndarray) -> int:
@@ -172,4 +187,16 @@ def format_summary(m: Metrics) -> str:
         lines.append(f"min obstacle clearance: {m.min_obstacle_clearance:.3f} m")
     lines.append(f"collisions: {m.collisions}")
     lines.append(f"barycentre error at the end: {m.barycenter_error:.3f} m")
+    if m.links:
+        lines.append("links j->i: received, dropped %, duplicated, reordered, corrupted, "
+                     "delay mean±std [ms], age of states used mean/p95/max [ms]")
+        for name, st in m.links.items():
+            received = st.get("received") or 0
+            dropped = 100.0 * (st.get("dropped") or 0) / received if received else 0.0
+            ages = "/".join("-" if st.get(k) is None else f"{1e3 * st[k]:.0f}"
+                            for k in ("age_mean", "age_p95", "age_max"))
+            delay = ("-" if st.get("delay_mean") is None
+                     else f"{1e3 * st['delay_mean']:.0f}±{1e3 * st['delay_std']:.0f}")
+            lines.append(f"  {name}: {received}, {dropped:.1f} %, {st.get('duplicated')}, "
+                         f"{st.get('reordered')}, {st.get('corrupted')}, {delay}, {ages}")
     return "\n".join(lines)

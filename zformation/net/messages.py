@@ -7,6 +7,7 @@ reason, which receivers count and drop (never a crash). Pure: no zenoh here.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -139,7 +140,8 @@ class State:
     """Robot i → everyone: what the paper's robots share (pose and detected obstacles).
 
     velocity: the offset-point velocity u_i last commanded (for delay compensation);
-    stamp: the sender's wall clock (s) when published.
+    stamp: the sender's wall clock (s) when published; crc: CRC-32 of the map packed
+    without it, so that a corrupted state is rejected (optional for readers).
     """
 
     id: int
@@ -152,14 +154,18 @@ class State:
     stamp: float = 0.0
 
     def encode(self) -> bytes:
-        return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
-                     "seq": self.seq, "pose": list(self.pose),
-                     "obstacles": [o.to_dict() for o in self.obstacles],
-                     "velocity": list(self.velocity), "stamp": self.stamp})
+        body = {"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t, "seq": self.seq,
+                "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles],
+                "velocity": list(self.velocity), "stamp": self.stamp}
+        body["crc"] = zlib.crc32(pack(body))
+        return pack(body)
 
     @classmethod
     def decode(cls, data: bytes) -> State:
         o = unpack(data)
+        crc = o.pop("crc", None)
+        if crc is not None and crc != zlib.crc32(pack(o)):
+            raise MessageError("bad_crc")
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
                    _vector(o.get("pose"), 3, "pose"), _obstacles(o),
                    _vector(o.get("velocity"), 2, "velocity"), _number(o, "stamp"))
@@ -246,3 +252,47 @@ class Event:
         if rid is not None:
             rid = _integer(o, "id")
         return cls(_number(o, "t"), kind, rid, detail)
+
+
+@dataclass(frozen=True)
+class LinkReport:
+    """Robot i → log, about once a second: cumulative diagnostics of its links j → i."""
+
+    id: int
+    t: float
+    links: dict
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "id": self.id, "t": self.t, "links": self.links})
+
+    @classmethod
+    def decode(cls, data: bytes) -> LinkReport:
+        o = unpack(data)
+        links = o.get("links")
+        if not isinstance(links, dict):
+            raise MessageError("bad_field", "links")
+        return cls(_integer(o, "id"), _number(o, "t"), links)
+
+
+@dataclass(frozen=True)
+class Impair:
+    """Operator → robots: change the links `links` ([[from, to], ...], or None for all)."""
+
+    change: dict
+    links: list | None = None
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "links": self.links, "change": self.change})
+
+    @classmethod
+    def decode(cls, data: bytes) -> Impair:
+        o = unpack(data)
+        change, links = o.get("change"), o.get("links")
+        if not isinstance(change, dict):
+            raise MessageError("bad_field", "change")
+        if links is not None and (not isinstance(links, list) or not all(
+                isinstance(pair, list) and len(pair) == 2
+                and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)
+                for pair in links)):
+            raise MessageError("bad_field", "links")
+        return cls(change, links)

@@ -2,9 +2,10 @@
 
 On each sense from the world it publishes its state (pose and detected obstacles, as the
 paper's robots share them), computes its command with ``RobotController`` from its own
-sense and the states of the others, and sends it to the world. Lockstep: it waits for the
-states of this tick from every member still alive (re-sending its own while it waits).
-Real time: it uses the latest state of each robot heard within ``neighbour_timeout``.
+sense and the states of the others as its links deliver them (``Receiver``), and sends it
+to the world. Lockstep: it waits until the states of this tick from every member still
+alive have reached it (re-sending its own while it waits); link delays are in simulated
+time. Real time: it uses what its links have delivered, in wall-clock time.
 """
 
 from __future__ import annotations
@@ -15,9 +16,19 @@ import time
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.robot import NeighbourView, RobotController
+from zformation.control.robot import RobotController
+from zformation.errors import ConfigError
 from zformation.net import keys
-from zformation.net.messages import Command, Event, MessageError, Sense, State
+from zformation.net.messages import (
+    Command,
+    Event,
+    Impair,
+    LinkReport,
+    MessageError,
+    Sense,
+    State,
+)
+from zformation.net.receiver import Receiver
 from zformation.net.zenoh_session import Bus
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say
 
@@ -29,14 +40,20 @@ class RobotNode:
     def __init__(self, config: Config, robot_id: int, bus: Bus, stop: threading.Event):
         self.config, self.id, self.bus, self.stop = config, robot_id, bus, stop
         self.fleet = config.scenario.name
-        self.controller = RobotController(robot_id, config)
+        self.role = f"robot {robot_id}"
         self.inbox = Inbox()
         self.rejected = Rejections()
-        self.latest: dict[int, tuple[State, float]] = {}  # id -> (state, monotonic arrival)
-        self.by_tick: dict[int, dict[int, State]] = {}  # lockstep: tick -> id -> state
         self.alive: set[int] = set()
         self.world_alive = False
-        self.world_seen = False
+        self.report_every = max(1, int(round(config.control.rate)))
+        self._reset()
+
+    def _reset(self) -> None:
+        """A fresh controller and links: at start and when a world (re)appears."""
+        self.controller = RobotController(self.id, self.config)
+        self.receiver = Receiver(self.config, self.id)
+        self.arrived: dict[int, set[int]] = {}  # lockstep: tick -> ids whose state came
+        self.early: list[tuple[State, bytes]] = []  # lockstep: came before our own sense
         self.sense: Sense | None = None  # the tick being worked on
         self.own_state: bytes | None = None
         self.cmd_sent_for: int | None = None
@@ -50,19 +67,20 @@ class RobotNode:
         self.bus.subscribe(keys.robot_key(f, self.id, "sense"), self.inbox.sample)
         self.bus.subscribe(f"zf/{f}/robot/*/state", self.inbox.sample)
         self.bus.subscribe(keys.world_key(f, "events"), self.inbox.sample)
+        self.bus.subscribe(keys.control_key(f, "impair"), self.inbox.sample)
         self.bus.watch_liveliness(f"zf/{f}/alive/**", self.inbox.liveliness)
         self.bus.token(keys.alive_key(f, "robot", self.id))
 
     def run(self) -> int:
         self.start()
-        say(f"robot {self.id}", "up, waiting for the world")
+        say(self.role, "up, waiting for the world")
         while not self.stop.is_set() and not self.done:
             item = self.inbox.get(0.05)
             if item is not None:
                 self.handle(item)
             self.maybe_resend()
-        say(f"robot {self.id}", f"exiting; rejected {self.rejected.total} messages "
-                                f"{self.rejected.to_dict()}")
+        say(self.role, f"exiting; rejected {self.rejected.total} messages "
+                       f"{self.rejected.to_dict()}")
         return 0
 
     # -- input ----------------------------------------------------------------------------
@@ -75,9 +93,11 @@ class RobotNode:
             if leaf == "sense":
                 self._on_sense(Sense.decode(item.payload))
             elif leaf == "state":
-                self._on_state(item.key, State.decode(item.payload))
+                self._on_state(item.key, item.payload)
             elif leaf == "events":
                 self._on_event(Event.decode(item.payload))
+            elif leaf == "impair":
+                self._on_impair(Impair.decode(item.payload))
         except MessageError as exc:
             self.rejected.add(exc.reason)
 
@@ -86,32 +106,37 @@ class RobotNode:
         if parts[3:4] == ["world"]:
             self.world_alive = alive
             if alive:
-                self.world_seen = True
-                say(f"robot {self.id}", "world is up")
+                say(self.role, "world is up")
             else:
-                self._world_lost()
+                say(self.role, "world lost: no more commands until it is back")
+                self._reset()
+                self.done = self.config.runtime.on_world_lost == "exit"
         elif parts[3:4] == ["robot"] and len(parts) == 5 and parts[4].isdigit():
             rid = int(parts[4])
             if alive:
                 self.alive.add(rid)
             else:
                 self.alive.discard(rid)
-                self.latest.pop(rid, None)
+                self.receiver.forget(rid)
                 self.try_command()
-
-    def _world_lost(self) -> None:
-        say(f"robot {self.id}", "world lost: no more commands until it is back")
-        self.sense = None
-        self.cmd_sent_for = None
-        self.by_tick.clear()
-        self.controller = RobotController(self.id, self.config)  # a new world runs anew
-        if self.config.runtime.on_world_lost == "exit":
-            self.done = True
 
     def _on_event(self, event: Event) -> None:
         if event.kind == "end":
-            say(f"robot {self.id}", f"world ended the run at t = {event.t:.2f} s")
+            say(self.role, f"world ended the run at t = {event.t:.2f} s")
             self.done = True
+
+    def _on_impair(self, impair: Impair) -> None:
+        sources = (None if impair.links is None
+                   else [src for src, dst in impair.links if dst == self.id])
+        if sources == []:
+            return
+        try:
+            self.receiver.change(sources, impair.change)
+        except ConfigError as exc:
+            self.rejected.add("bad_impair")
+            say(self.role, f"impair rejected: {exc}")
+            return
+        say(self.role, f"links from {sources or 'all'} changed: {impair.change}")
 
     def _on_sense(self, sense: Sense) -> None:
         if sense.id != self.id:
@@ -119,7 +144,7 @@ class RobotNode:
             return
         current = self.sense
         if current is not None and sense.tick == current.tick and sense.clock == "lockstep":
-            # the world re-sent this tick: it may have missed our command
+            # the world sent this tick again: it may have missed our command
             if self.cmd_sent_for == sense.tick and self.cmd_payload is not None:
                 self.bus.put(keys.robot_key(self.fleet, self.id, "cmd"), self.cmd_payload)
             return
@@ -133,11 +158,12 @@ class RobotNode:
                                sense.obstacles, velocity, time.time()).encode()
         self.bus.put(keys.robot_key(self.fleet, self.id, "state"), self.own_state)
         self.resend = Deadline(RESEND_AFTER)
-        for tick in [k for k in self.by_tick if k < sense.tick]:
-            del self.by_tick[tick]
+        for tick in [k for k in self.arrived if k < sense.tick]:
+            del self.arrived[tick]
         self.try_command()
 
-    def _on_state(self, key: str, state: State) -> None:
+    def _on_state(self, key: str, payload: bytes) -> None:
+        state = State.decode(payload)
         parsed = keys.parse_robot_key(key)
         if parsed is None or parsed[0] != state.id:
             self.rejected.add("id_mismatch")
@@ -147,53 +173,56 @@ class RobotNode:
         if state.id not in self.config.ids:
             self.rejected.add("unknown_robot")
             return
-        now = time.monotonic()
-        previous = self.latest.get(state.id)
-        if previous is None or state.tick >= previous[0].tick:
-            self.latest[state.id] = (state, now)
-        if self.sense is not None and self.sense.clock == "lockstep":
-            if state.tick > self.sense.tick + FUTURE_TICKS:
-                self.rejected.add("future_tick")
-                return
-            if state.tick >= self.sense.tick:
-                self.by_tick.setdefault(state.tick, {})[state.id] = state
-                self.try_command()
-        elif self.sense is None and (state.tick in self.by_tick or len(self.by_tick) < 4):
-            self.by_tick.setdefault(state.tick, {})[state.id] = state  # before our first sense
+        sense = self.sense
+        if sense is not None and sense.clock == "realtime":
+            self.receiver.offer(state, payload, time.monotonic(), np.array(sense.pose[:2]))
+            return
+        # lockstep (or before the first sense): one arrival per (robot, tick)
+        current = -1 if sense is None else sense.tick
+        if state.tick > current + FUTURE_TICKS:
+            self.rejected.add("future_tick")
+            return
+        if state.tick < current:
+            return  # a re-send of a tick we are done with
+        arrived = self.arrived.setdefault(state.tick, set())
+        if state.id in arrived:
+            return
+        arrived.add(state.id)
+        if sense is not None and state.tick == current:
+            self.receiver.offer(state, payload, state.t, np.array(sense.pose[:2]))
+        else:
+            self.early.append((state, payload))  # offered once our sense of its tick comes
+        self.try_command()
 
     # -- output ---------------------------------------------------------------------------
-    def neighbours(self) -> list[NeighbourView] | None:
-        """The states this tick's command uses, or None while some are still missing."""
-        sense = self.sense
-        if sense.clock == "lockstep":
-            have = self.by_tick.get(sense.tick, {})
-            need = [m for m in sense.members if m != self.id and m in self.alive]
-            if any(m not in have for m in need):
-                return None
-            return [NeighbourView(m, have[m].pose, have[m].obstacles, have[m].velocity,
-                                  sense.t - have[m].t) for m in need]
-        now = time.monotonic()
-        timeout = self.config.runtime.neighbour_timeout
-        views = []
-        for rid, (state, arrived) in sorted(self.latest.items()):
-            if now - arrived <= timeout and rid in self.alive:
-                age = max(0.0, time.time() - state.stamp)
-                views.append(NeighbourView(rid, state.pose, state.obstacles, state.velocity,
-                                           age))
-        return views
-
     def try_command(self) -> None:
         sense = self.sense
         if sense is None or self.cmd_sent_for == sense.tick or not self.world_alive:
             return
-        views = self.neighbours()
-        if views is None:
-            return
+        own_xy = np.array(sense.pose[:2])
+        if sense.clock == "lockstep":
+            due = [(s, p) for s, p in self.early if s.tick == sense.tick]
+            self.early = [(s, p) for s, p in self.early if s.tick > sense.tick]
+            for state, payload in due:
+                self.receiver.offer(state, payload, state.t, own_xy)
+            members = {m for m in sense.members if m != self.id and m in self.alive}
+            if not members <= self.arrived.get(sense.tick, set()):
+                return
+            self.receiver.deliver(sense.t)
+            views = self.receiver.views(sense.t, members)
+        else:
+            self.receiver.deliver(time.monotonic())
+            wall = time.time()
+            ages = {rid: max(0.0, wall - s.stamp) for rid, s in self.receiver.latest.items()}
+            views = self.receiver.views(sense.t, self.alive, ages)
         cmd = self.controller.step(np.array(sense.pose), sense.obstacles, views, sense.t)
         self.cmd_payload = Command(self.id, sense.tick, sense.t,
                                    (float(cmd[0]), float(cmd[1]))).encode()
         self.bus.put(keys.robot_key(self.fleet, self.id, "cmd"), self.cmd_payload)
         self.cmd_sent_for = sense.tick
+        if (sense.tick + 1) % self.report_every == 0:
+            self.bus.put(keys.robot_key(self.fleet, self.id, "links"),
+                         LinkReport(self.id, sense.t, self.receiver.diagnostics()).encode())
 
     def maybe_resend(self) -> None:
         """Lockstep: re-send our state while the tick's command still waits on others."""

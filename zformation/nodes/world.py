@@ -18,6 +18,7 @@ from zformation.net import keys
 from zformation.net.messages import (
     Command,
     Event,
+    Impair,
     MessageError,
     Sense,
     Truth,
@@ -58,6 +59,7 @@ class WorldNode:
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
         self.bus.subscribe(f"zf/{self.fleet}/robot/*/cmd", self.inbox.sample)
+        self.bus.subscribe(keys.control_key(self.fleet, "impair"), self.inbox.sample)
         self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
         self.bus.token(keys.alive_key(self.fleet, "world"))
 
@@ -68,6 +70,9 @@ class WorldNode:
     def handle(self, item: Item) -> None:
         if item.alive is not None:
             self._liveliness(item.key, item.alive)
+            return
+        if item.key == keys.control_key(self.fleet, "impair"):
+            self._impair(item.payload)
             return
         parsed = keys.parse_robot_key(item.key)
         try:
@@ -86,6 +91,16 @@ class WorldNode:
                 self.commands[cmd.id] = cmd
         else:
             self._apply(cmd)
+
+    def _impair(self, payload: bytes) -> None:
+        """Log a live link change as an event (the robots apply it on their side)."""
+        try:
+            impair = Impair.decode(payload)
+        except MessageError as exc:
+            self.rejected.add(exc.reason)
+            return
+        say("world", f"links {impair.links or 'all'} changed: {impair.change}")
+        self.publish_event("impair", None, links=impair.links, change=impair.change)
 
     def _liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")

@@ -17,10 +17,11 @@ import numpy as np
 from zformation.config import Config
 from zformation.control.formation import desired_sigma_distances
 from zformation.control.laws import control_update, neighbour_edges, obstacle_push
-from zformation.control.robot import NeighbourView, RobotController
+from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
-from zformation.net.messages import Event, State, Truth, encode_obstacles
+from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
+from zformation.net.receiver import Receiver
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
@@ -61,6 +62,16 @@ class _Fleet:
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
 
 
+def _robot_step(ctl: RobotController, receiver: Receiver, sense, states: list[State],
+                payloads: list[bytes], t: float) -> np.ndarray:
+    """One robot's tick as its process does it: offer what arrived, deliver, command."""
+    for state, payload in zip(states, payloads, strict=True):
+        if state.id != ctl.id:
+            receiver.offer(state, payload, t, sense.pose[:2])
+    receiver.deliver(t)
+    return ctl.step(sense.pose, sense.obstacles, receiver.views(t, None), t)
+
+
 def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResult:
     """Simulate `config` and write its run log to `out`."""
     rng = np.random.default_rng(np.random.SeedSequence(config.scenario.seed).spawn(1)[0])
@@ -71,11 +82,14 @@ def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResu
     truth_key = keys.world_key(fleet_name, "truth")
     state_keys = [keys.robot_key(fleet_name, i, "state") for i in ids]
     events_key = keys.world_key(fleet_name, "events")
-    # per-robot path when robots see different things (noise) or when asked
-    per_robot = local or config.world.obstacle_noise > 0.0
+    # per-robot path when robots see different things (noise, links) or when asked
+    per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
     controllers = [RobotController(i, config) for i in ids] if per_robot else None
+    receivers = [Receiver(config, i) for i in ids] if per_robot else None
     fleet = None if per_robot else _Fleet(config)
     monitor = CollisionMonitor(config, world.obstacles)
+    links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
+    report_every = max(1, int(round(config.control.rate)))
     with RunLogWriter(out, config.to_json()) as log:
         log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
         for k in range(config.ticks + 1):
@@ -85,18 +99,21 @@ def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResu
             if k == config.ticks:
                 break
             senses = world.sense()
-            states = [State(rid, k, t, k, tuple(s.pose.tolist()), s.obstacles,
+            states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
                             tuple((controllers[n].velocity if per_robot
                                    else fleet.velocity[n]).tolist()), t)
                       for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
-            for key, state in zip(state_keys, states, strict=True):
-                log.write(key, t_ns, state.encode())
+            payloads = [state.encode() for state in states]
+            for key, payload in zip(state_keys, payloads, strict=True):
+                log.write(key, t_ns, payload)
             if per_robot:
                 world.inputs = np.array([
-                    ctl.step(s.pose, s.obstacles,
-                             [NeighbourView(o.id, o.pose, o.obstacles, o.velocity)
-                              for o in states if o.id != ctl.id], t)
-                    for ctl, s in zip(controllers, senses, strict=True)])
+                    _robot_step(ctl, receiver, s, states, payloads, t)
+                    for ctl, receiver, s in zip(controllers, receivers, senses, strict=True)])
+                if (k + 1) % report_every == 0:
+                    for key, receiver in zip(links_keys, receivers, strict=True):
+                        log.write(key, t_ns, LinkReport(receiver.id, t,
+                                                        receiver.diagnostics()).encode())
             else:
                 poses = np.array([s.pose for s in senses])
                 world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),

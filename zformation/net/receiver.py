@@ -1,0 +1,121 @@
+"""Robot i's receiving side of the links j → i: impairments, delivery, latest states, diagnostics.
+
+Pure (no zenoh, no clock): the robot process and the batch simulation both feed it the
+states they receive and ask it, at each control tick, which neighbour states to use.
+Times are the caller's clock: simulated seconds in lockstep and batch, wall-clock seconds
+in real time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from zformation.config import Config
+from zformation.control.robot import NeighbourView
+from zformation.net.links import Link, LinkQueue, apply_change
+from zformation.net.messages import MessageError, State
+
+LINK_STREAM = 0x11AC  # SeedSequence key that separates link randomness from the world's
+DUE_SLACK = 1e-9  # s: a delivery due at t_k up to rounding is delivered at t_k
+
+
+def link_rng(seed: int, src: int, dst: int) -> np.random.Generator:
+    """The Generator of link src → dst: the same in every process for the same seed."""
+    return np.random.default_rng(np.random.SeedSequence([seed, LINK_STREAM, src, dst]))
+
+
+class Receiver:
+    """Robot `robot_id`'s view of the others through their links."""
+
+    def __init__(self, config: Config, robot_id: int):
+        self.config, self.id = config, robot_id
+        self.links: dict[int, Link] = {
+            j: Link(config.links.for_link(j, robot_id), link_rng(config.scenario.seed, j,
+                                                                  robot_id))
+            for j in config.ids if j != robot_id}
+        self.perfect = config.links.is_perfect
+        self.queue: LinkQueue[tuple[int, bytes, bytes, State]] = LinkQueue()
+        self.latest: dict[int, State] = {}
+        self.rejected: dict[int, int] = {j: 0 for j in self.links}
+        self.ages: dict[int, list[float]] = {j: [] for j in self.links}
+        self.delays: dict[int, list[float]] = {j: [] for j in self.links}
+        self._pushed = 0
+
+    def offer(self, state: State, payload: bytes, now: float, own_xy: np.ndarray) -> None:
+        """A state from robot j reached us from the network at `now`."""
+        link = self.links.get(state.id)
+        if link is None:
+            return
+        distance = math.dist(state.pose[:2], own_xy)
+        for deliver_at, data in link.offer(payload, now, distance):
+            self.delays[state.id].append(deliver_at - now)
+            self.queue.push(deliver_at, self._pushed, (state.id, data, payload, state))
+            self._pushed += 1
+
+    def deliver(self, now: float) -> None:
+        """Take in every delivery due by `now`; corrupted ones fail their CRC and are dropped."""
+        for sender, data, offered, state in self.queue.pop_due(now + DUE_SLACK):
+            if data is not offered:  # the link flipped a bit
+                try:
+                    state = State.decode(data)
+                except MessageError:
+                    self.rejected[sender] += 1
+                    continue
+                if state.id != sender:
+                    self.rejected[sender] += 1
+                    continue
+            previous = self.latest.get(sender)
+            if previous is None or state.tick >= previous.tick:
+                self.latest[sender] = state
+
+    def next_due(self) -> float | None:
+        return self.queue.next_due()
+
+    def forget(self, robot_id: int) -> None:
+        self.latest.pop(robot_id, None)
+
+    def views(self, now: float, members: set[int] | None, ages: dict[int, float] | None = None
+              ) -> list[NeighbourView]:
+        """Neighbour views for a command at `now`: latest state of each robot in `members`
+        (all if None) no older than the neighbour timeout. `ages` overrides the age of a
+        state (real time: from its sender's stamp); else age = now − its t."""
+        timeout = self.config.runtime.neighbour_timeout
+        out = []
+        for rid in sorted(self.latest):
+            if members is not None and rid not in members:
+                continue
+            state = self.latest[rid]
+            age = ages[rid] if ages is not None and rid in ages else now - state.t
+            if age > timeout:
+                continue
+            self.ages[rid].append(age)
+            out.append(NeighbourView(rid, state.pose, state.obstacles, state.velocity, age))
+        return out
+
+    def change(self, sources: list[int] | None, change: dict) -> None:
+        """Apply a live impairment change to the links from `sources` (all if None)."""
+        for j, link in self.links.items():
+            if sources is None or j in sources:
+                link.set_params(apply_change(link.params, change))
+        self.perfect = all(link.params.is_perfect for link in self.links.values())
+
+    def diagnostics(self) -> dict[str, dict]:
+        """The /links message body: cumulative counters and ages of the states used."""
+        out = {}
+        for j, link in self.links.items():
+            ages, delays = self.ages[j], self.delays[j]
+            c = link.counters()
+            out[str(j)] = {
+                "received": c["received"], "dropped": c["dropped"],
+                "duplicated": c["duplicated"], "reordered": c["reordered"],
+                "corrupted": c["corrupted"], "rejected": self.rejected[j],
+                "used": len(ages),
+                "delay_mean": float(np.mean(delays)) if delays else None,
+                "delay_std": float(np.std(delays)) if delays else None,
+                "age_mean": float(np.mean(ages)) if ages else None,
+                "age_p95": float(np.percentile(ages, 95)) if ages else None,
+                "age_max": float(np.max(ages)) if ages else None}
+        return out
+
