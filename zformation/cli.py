@@ -76,6 +76,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
 
+    p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
+    _config_args(p)
+    p.add_argument("--delay", default="0,50,100,200,400,800", help="delays [ms], comma-separated")
+    p.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss fractions, comma-separated")
+    p.add_argument("--compensation", default="none", help="none,extrapolate")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per grid point")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+
     p = sub.add_parser("impair", help="change link impairments of a running fleet, live")
     p.add_argument("--fleet", required=True, help="the fleet name (scenario.name)")
     which = p.add_mutually_exclusive_group(required=True)
@@ -222,6 +231,40 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return code
 
 
+def _numbers(text: str, key: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(key, f"needs comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise ConfigError(key, f"needs non-negative numbers, got {text!r}")
+    return values
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from zformation.analysis.plots import plot_sweep
+    from zformation.analysis.sweep import run_sweep
+
+    delays = _numbers(args.delay, "--delay")
+    losses = _numbers(args.loss, "--loss")
+    if any(v > 1 for v in losses):
+        raise ConfigError("--loss", "loss fractions must be in [0, 1]")
+    comps = [c.strip() for c in args.compensation.split(",") if c.strip()]
+    if not comps or any(c not in ("none", "extrapolate") for c in comps):
+        raise ConfigError("--compensation", "must be none and/or extrapolate")
+    if args.seeds < 1:
+        raise ConfigError("--seeds", "must be at least 1")
+    out = Path(args.out)
+    started = time.monotonic()
+    rows = run_sweep(args.config, args.overrides, delays, losses, comps, args.seeds, out,
+                     args.workers)
+    figure = plot_sweep(rows, out / "sweep.png",
+                        f"{Path(args.config).stem}: {args.seeds} seed(s) per point")
+    print(f"{len(rows)} runs in {time.monotonic() - started:.0f} s: {out / 'metrics.csv'}, "
+          f"{figure}")
+    return 0
+
+
 def cmd_impair(args: argparse.Namespace) -> int:
     import tomllib
 
@@ -277,7 +320,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
             "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch,
-            "router": cmd_router, "impair": cmd_impair}
+            "router": cmd_router, "impair": cmd_impair,
+            "sweep": cmd_sweep}
 
 
 def main(argv: list[str] | None = None) -> int:

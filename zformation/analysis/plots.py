@@ -99,3 +99,40 @@ def _draw_shape(ax, xy: np.ndarray, pairs: np.ndarray) -> None:
     for i, j in pairs:
         ax.plot([xy[i, 0], xy[j, 0]], [xy[i, 1], xy[j, 1]], "-", color="grey", lw=0.6,
                 alpha=0.6)
+
+
+SWEEP_PANELS = (("shape_distortion", "shape distortion [m]"),
+                ("convergence_time", "convergence time [s] (±5 %)"),
+                ("min_inter_robot_distance", "min inter-robot distance [m]"),
+                ("collisions", "collisions"))
+
+
+def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
+    """The sweep's metrics against delay: one colour per loss, dashed with compensation.
+
+    Each point is the mean over seeds; a run that never converged counts at its duration."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    losses = sorted({r["loss"] for r in rows})
+    comps = sorted({r["compensation"] for r in rows}, key=lambda c: c != "none")
+    colours = plt.cm.viridis(np.linspace(0.0, 0.85, len(losses)))
+    horizon = max((r["convergence_time"] or 0.0) for r in rows) or 1.0
+    for ax, (key, label) in zip(axes.flat, SWEEP_PANELS, strict=True):
+        for colour, loss in zip(colours, losses, strict=True):
+            for comp in comps:
+                sel = [r for r in rows if r["loss"] == loss and r["compensation"] == comp]
+                delays = sorted({r["delay_ms"] for r in sel})
+                means = [np.mean([horizon if r[key] is None or r[key] == "" else float(r[key])
+                                  for r in sel if r["delay_ms"] == d]) for d in delays]
+                ax.plot(delays, means, "o-" if comp == "none" else "s--", color=colour,
+                        lw=1.4, ms=4, label=f"loss {loss:.0%}, {comp}")
+        ax.set_xlabel("delay on every robot link [ms]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=7, ncol=2)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
