@@ -1,0 +1,407 @@
+"""The distributed runtime (issue 3): world, robots and recorder as separate OS processes.
+
+Every test gives every process its own loopback port through `network.world_listen`,
+synchronises on the processes' output lines (with timeouts), and leaves no child behind:
+the `processes` fixture (conftest.py) stops whatever a test started, and the launcher's
+children, whose pids the tests read from its stderr, are adopted for the same cleanup.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from zformation.analysis.metrics import compute_metrics
+from zformation.config import NetworkConfig
+from zformation.net.messages import Event, MessageError, Truth
+from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+from zformation.runlog import read_run_log
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+FIG5 = CONFIGS / "paper_fig5.toml"
+FLEET = "paper"  # scenario.name of paper_fig5.toml
+IDS = (0, 1, 2, 3)
+RATE = 20.0  # control.rate of paper_fig5.toml
+STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
+TRAJECTORY_TOL = 1e-6  # m: lockstep == batch
+
+
+def zf(*args: str | Path) -> list[str]:
+    return [sys.executable, "-m", "zformation", *map(str, args)]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def net_set(port: int) -> list[str]:
+    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
+
+
+def wait_listening(port: int, timeout: float) -> None:
+    """Poll until something accepts TCP connections on 127.0.0.1:port."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), 0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
+
+
+def cmdline(pid: int) -> list[str]:
+    with open(f"/proc/{pid}/cmdline", "rb") as f:
+        return [a.decode() for a in f.read().split(b"\0") if a]
+
+
+def proc_stat(pid: int) -> tuple[str, int]:
+    """(state, parent pid) of a process, from /proc/<pid>/stat."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[1])
+
+
+def zformation_role(argv: list[str]) -> tuple[str, ...]:
+    """("world",), ("record",), ("robot", "K"), ... of a `python -m zformation` argv."""
+    idx = next(n for n in range(1, len(argv)) if argv[n] == "zformation" and argv[n - 1] == "-m")
+    command = argv[idx + 1]
+    if command == "robot":
+        return command, argv[argv.index("--id", idx) + 1]
+    return (command,)
+
+
+def batch_log(tmp_path: Path, sets: list[str], name: str = "batch.mcap"):
+    out = tmp_path / name
+    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    return read_run_log(out)
+
+
+def events_of(log) -> list[Event]:
+    out = []
+    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
+        try:
+            out.append(Event.decode(data))
+        except MessageError:
+            continue
+    return out
+
+
+def assert_same_trajectory(run, batch) -> None:
+    np.testing.assert_array_equal(run.ticks, batch.ticks)
+    assert run.ids == batch.ids
+    assert not np.isnan(run.poses).any(), "a tick lacks the truth of some robot"
+    np.testing.assert_allclose(run.times, batch.times, rtol=0, atol=1e-9)
+    gap = np.abs(run.poses[..., :2] - batch.poses[..., :2])
+    worst = np.unravel_index(np.argmax(gap), gap.shape)
+    assert gap.max() <= TRAJECTORY_TOL, (
+        f"lockstep differs from batch by {gap.max():.3g} m at tick {run.ticks[worst[0]]}, "
+        f"robot {run.ids[worst[1]]}")
+
+
+def start_launch(processes, tmp_path: Path, out: Path, sets: list[str], clock: str = "lockstep"):
+    """`zformation launch`; returns (launcher Proc, {role: pid}) once all six are started."""
+    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", clock, *sets),
+                             "launch", cwd=tmp_path)
+    pids = {}
+    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
+        match = launch.wait_line(rf"^\[launch (\d+)\] started {role}: pid (\d+)$", STARTUP)
+        assert int(match[1]) == launch.pid
+        pids[role] = int(match[2])
+        processes.adopt(pids[role])
+    return launch, pids
+
+
+def start_fleet(processes, out: Path, sets: list[str], port: int, robots=IDS):
+    """world (lockstep, waiting for the recorder), recorder and robots, each started by hand."""
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder", *sets),
+                            "world")
+    wait_listening(port, STARTUP)
+    recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
+    recorder.wait_line(rf"recording zf/{FLEET}/\*\* to", STARTUP)
+    started = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+               for i in robots}
+    return world, recorder, started
+
+
+# -- 1. lockstep launch: six processes, the batch trajectory -------------------------------
+def test_lockstep_launch_runs_six_processes_and_equals_batch(processes, free_port, tmp_path):
+    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
+    out = tmp_path / "run.mcap"
+    launch, pids = start_launch(processes, tmp_path, out, sets)
+    assert len(set(pids.values())) == 6
+    assert launch.pid not in pids.values()
+
+    launch.wait_line(r"\[world (\d+)\] lockstep run of 20 s with robots \[0, 1, 2, 3\]", STARTUP)
+    expected = {"world": ("world",), "recorder": ("record",),
+                **{f"robot {i}": ("robot", str(i)) for i in IDS}}
+    for role, pid in pids.items():  # while the run is going
+        state, parent = proc_stat(pid)
+        assert state not in ("Z", "X"), f"{role} (pid {pid}) is not running"
+        assert parent == launch.pid, f"{role} (pid {pid}) is not the launcher's child"
+        argv = cmdline(pid)
+        assert zformation_role(argv) == expected[role], (role, argv)
+    assert f"[world {pids['world']}] lockstep run of" in launch.text()
+
+    assert launch.wait(120) == 0, launch.text()
+    run = read_run_log(out)
+    assert not run.truncated
+    assert_same_trajectory(run, batch_log(tmp_path, sets))
+    counts = run.raw.metadata["zformation.recorder"]
+    assert counts["received"] == counts["written"] and int(counts["written"]) > 0, counts
+    assert counts["pid"] == str(pids["recorder"])
+
+
+# -- 2. real time ---------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_realtime_launch_reaches_the_batch_formation(processes, free_port, tmp_path):
+    sets = net_set(free_port)  # the full 60 s of the paper's Fig. 5
+    out = tmp_path / "realtime.mcap"
+    launch, _ = start_launch(processes, tmp_path, out, sets, clock="realtime")
+    assert launch.wait(180) == 0, launch.text()
+    run = compute_metrics(read_run_log(out))
+    batch = compute_metrics(batch_log(tmp_path, sets))
+    assert set(run.final_distances) == set(batch.final_distances)
+    for pair, d in batch.final_distances.items():
+        assert abs(run.final_distances[pair] - d) <= 0.1, (pair, run.final_distances, d)
+    # The law steers the offset points; the robots' centres (what the barycentre is computed
+    # from) sit l = 0.2 m behind them, so even the batch run ends ~0.2 m off the goal.
+    assert run.barycenter_error < 0.5, (run.barycenter_error, batch.barycenter_error)
+
+
+# -- 3. a subscriber written from the README's wire protocol only ---------------------------
+SUBSCRIBER = r'''
+"""Watch a fleet's robot states: zenoh and msgpack only, from the README's wire protocol."""
+import json
+import sys
+import threading
+import time
+
+import msgpack
+import zenoh
+
+endpoint, fleet, count, distinct = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+config = zenoh.Config()
+config.insert_json5("mode", '"client"')
+config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+config.insert_json5("scouting/multicast/enabled", "false")
+
+lock = threading.Lock()
+done = threading.Event()
+seqs = {}
+problems = []
+
+
+def is_number(x):
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def check(key, m):
+    if not isinstance(m, dict) or m.get("v") != 1:
+        return "not a v1 map"
+    if not isinstance(m.get("id"), int) or key.split("/")[3] != str(m["id"]):
+        return "id"
+    if not isinstance(m.get("tick"), int):
+        return "tick"
+    if not is_number(m.get("t")):
+        return "t"
+    if not isinstance(m.get("seq"), int):
+        return "seq"
+    pose = m.get("pose")
+    if not isinstance(pose, list) or len(pose) != 3 or not all(is_number(p) for p in pose):
+        return "pose"
+    if not isinstance(m.get("obstacles"), list):
+        return "obstacles"
+    return None
+
+
+def on_sample(sample):
+    key = str(sample.key_expr)
+    try:
+        m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        problem = check(key, m)
+    except Exception as exc:
+        m, problem = None, f"undecodable: {exc!r}"
+    with lock:
+        if problem:
+            problems.append(f"{key}: {problem}")
+            return
+        rid = m["id"]
+        if rid not in seqs:
+            seqs[rid] = []
+            print(json.dumps({"id": rid, "key": key, "t": m["t"], "seq": m["seq"],
+                              "pose": m["pose"]}), flush=True)
+        seqs[rid].append(m["seq"])
+        if len(seqs) >= count and all(len(set(s)) >= distinct for s in seqs.values()):
+            done.set()
+
+
+deadline = time.monotonic() + 30.0
+while True:  # the world may not listen yet
+    try:
+        session = zenoh.open(config)
+        break
+    except zenoh.ZError:
+        if time.monotonic() > deadline:
+            raise
+        time.sleep(0.1)
+subscriber = session.declare_subscriber(f"zf/{fleet}/robot/*/state", on_sample)
+print(json.dumps({"subscribed": True}), flush=True)
+finished = done.wait(60.0)
+subscriber.undeclare()
+session.close()
+with lock:
+    print(json.dumps({"done": finished, "problems": problems[:20],
+                      "seqs": {str(k): v for k, v in sorted(seqs.items())}}), flush=True)
+sys.exit(0 if finished and not problems else 1)
+'''
+
+
+def test_readme_subscriber_decodes_every_robot_state(processes, free_port, tmp_path):
+    script = tmp_path / "watch_states.py"
+    script.write_text(SUBSCRIBER)
+    # started first: it retries until the world listens, so it is there before tick 0
+    watcher = processes.start([sys.executable, str(script), endpoint(free_port), FLEET,
+                               str(len(IDS)), "20"], "subscriber", cwd=tmp_path)
+    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
+    launch, _ = start_launch(processes, tmp_path, tmp_path / "run.mcap", sets)
+
+    code = watcher.wait(90)
+    lines = [json.loads(line) for line in watcher.text("stdout").splitlines()]
+    assert code == 0, (lines, watcher.text())
+    first = [line for line in lines if "id" in line]
+    assert sorted(line["id"] for line in first) == list(IDS)  # one line per robot
+    for line in first:
+        assert line["key"] == f"zf/{FLEET}/robot/{line['id']}/state"
+    summary = lines[-1]
+    assert summary["done"] and not summary["problems"]
+    assert sorted(summary["seqs"]) == [str(i) for i in IDS]
+    for rid, seqs in summary["seqs"].items():
+        # README: seq "increases by one per state"; a robot re-sends its state (same seq) while
+    # it waits for its neighbours
+        assert all(b >= a for a, b in zip(seqs, seqs[1:], strict=False)), (rid, seqs)
+        distinct = sorted(set(seqs))
+        assert distinct == list(range(distinct[0], distinct[-1] + 1)), (rid, seqs)  # +1 each
+        assert seqs[-1] > seqs[0], (rid, seqs)
+    assert launch.wait(120) == 0, launch.text()
+
+
+# -- 4. robots joining by hand, a robot leaving ---------------------------------------------
+def test_robot_started_by_hand_joins_the_run(processes, free_port, tmp_path):
+    sets = ["--set", "scenario.duration=10", "--set", "runtime.join_timeout=20",
+            *net_set(free_port)]
+    out = tmp_path / "run.mcap"
+    world, recorder, robots = start_fleet(processes, out, sets, free_port, robots=(0, 1, 2))
+    for i in (0, 1, 2):
+        world.wait_line(rf"\] robot {i} joined$", STARTUP)
+    assert world.popen.poll() is None
+    assert "lockstep run of" not in world.text(), "the world started without robot 3"
+
+    robots[3] = processes.start(zf("robot", FIG5, "--id", 3, *sets), "robot 3")
+    world.wait_line(r"\] robot 3 joined$", STARTUP)
+    world.wait_line(r"lockstep run of 10 s with robots \[0, 1, 2, 3\]", STARTUP)
+    assert world.wait(60) == 0, world.text()
+    world.wait_line(r"finished at t = 10\.00 s", 1)
+    for i, robot in robots.items():
+        assert robot.wait(20) == 0, (i, robot.text())
+    assert recorder.wait(20) == 0, recorder.text()
+
+    run = read_run_log(out)
+    ticks = int(10 * RATE)
+    np.testing.assert_array_equal(run.ticks, np.arange(ticks + 1))
+    assert run.ids == IDS and not np.isnan(run.poses).any()
+    events = events_of(run)
+    assert sorted(e.id for e in events if e.kind == "joined") == list(IDS)
+    assert [e.detail.get("robots") for e in events if e.kind == "start"] == [list(IDS)]
+    # every robot took part from tick 0, so this is still the batch trajectory
+    assert_same_trajectory(run, batch_log(tmp_path, sets))
+
+
+def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, tmp_path):
+    duration, leaver = 20, 2
+    sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
+    out = tmp_path / "run.mcap"
+    world, recorder, robots = start_fleet(processes, out, sets, free_port)
+    world.wait_line(rf"lockstep run of {duration} s with robots \[0, 1, 2, 3\]", STARTUP)
+
+    # a few ticks of truth first, seen by a client of our own
+    ticks: queue.Queue[int] = queue.Queue()
+
+    def on_truth(key: str, payload: bytes) -> None:
+        with contextlib.suppress(MessageError):
+            ticks.put(Truth.decode(payload).tick)
+
+    network = NetworkConfig(world_listen=(endpoint(free_port),))
+    with Bus(zenoh_config(network, NetOptions(mode="client"), "test")) as bus:
+        bus.subscribe(f"zf/{FLEET}/world/truth", on_truth)
+        deadline = time.monotonic() + STARTUP
+        tick = -1
+        while tick < 20:
+            assert time.monotonic() < deadline, f"no truth beyond tick {tick}"
+            try:
+                tick = max(tick, ticks.get(timeout=max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                continue
+        os.kill(robots[leaver].pid, signal.SIGTERM)
+    sent_at = time.monotonic()
+
+    world.wait_line(rf"\] robot {leaver} left: stopped$", 10)
+    assert time.monotonic() - sent_at < 10
+    assert robots[leaver].wait(10) == 0, robots[leaver].text()
+    assert world.wait(60) == 0, world.text()  # no deadlock waiting for robot 2's commands
+    world.wait_line(rf"finished at t = {duration}\.00 s", 1)
+    for i, robot in robots.items():
+        assert robot.wait(20) == 0, (i, robot.text())
+    assert recorder.wait(20) == 0, recorder.text()
+
+    run = read_run_log(out)
+    n_ticks = int(duration * RATE)
+    np.testing.assert_array_equal(run.ticks, np.arange(n_ticks + 1))
+    events = events_of(run)
+    left = [e for e in events if e.kind == "left"]
+    assert [e.id for e in left] == [leaver], events
+    assert 0.0 < left[0].t < duration
+    end = [e for e in events if e.kind == "end"]
+    assert len(end) == 1 and end[0].detail["completed"] is True
+    assert end[0].detail["ticks"] == n_ticks
+    # the world stopped the robot that left: it stays where it was
+    col = run.ids.index(leaver)
+    after = run.times >= left[0].t + 2.0 / RATE
+    assert after.sum() > 10
+    still = run.poses[after, col]
+    np.testing.assert_allclose(still, np.broadcast_to(still[-1], still.shape), atol=1e-12)
+    others = [run.ids.index(i) for i in IDS if i != leaver]
+    moved = np.linalg.norm(run.poses[-1, others, :2] - run.poses[after][0, others, :2], axis=1)
+    assert (moved > 0.05).all(), "the others should go on moving"
+
+
+# -- bad starts --------------------------------------------------------------------------------
+def test_world_without_robots_gives_up_with_a_clear_message(processes, free_port):
+    world = processes.start(zf("world", FIG5, "--set", "runtime.join_timeout=1",
+                               *net_set(free_port)), "world")
+    code = world.wait(30)
+    assert code != 0
+    assert "no robot joined" in world.text(), world.text()
+
+
+def test_robot_with_an_unknown_id_exits_2_naming_the_option(processes, free_port):
+    robot = processes.start(zf("robot", FIG5, "--id", 99, *net_set(free_port)), "robot 99")
+    assert robot.wait(30) == 2
+    lines = [line for line in robot.text().splitlines() if line.strip()]
+    assert len(lines) == 1, lines
+    assert "--id" in lines[0] and "99" in lines[0], lines
+    assert robot.text("stdout") == ""
