@@ -73,11 +73,7 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
     ax_xy.grid(alpha=0.3)
     ax_xy.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, out)
 
 
 def _draw_obstacles(ax, obstacles) -> None:
@@ -131,6 +127,10 @@ def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
     axes.flat[0].legend(fontsize=7, ncol=2)
     fig.suptitle(title)
     fig.tight_layout()
+    return _save(fig, out)
+
+
+def _save(fig, out: str | Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
