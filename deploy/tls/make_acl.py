@@ -13,7 +13,7 @@ subjects), so this script writes one subject and one rule per robot.  Policy
 * everyone (any valid certificate) may declare subscribers on ``zf/FLEET/**``, declare
   liveliness tokens and liveliness subscribers on ``zf/FLEET/alive/**`` and query them,
   and receive every publication under ``zf/FLEET/**`` (router egress);
-* ``world`` may put ``robot/*/sense`` and ``world/*`` (truth, obstacles, events, clock);
+* ``world`` may put ``robot/*/sense`` and ``world/*`` (truth, obstacles, events);
 * ``robot-k`` may put ``robot/k/state``, ``robot/k/cmd``, ``robot/k/links``;
 * ``operator`` may put ``control/*`` (impair, stop);
 * ``recorder`` only subscribes: no put rule names it;
