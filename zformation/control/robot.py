@@ -36,6 +36,17 @@ class PushCache:
         self._offset = config.control.offset
         self._sets: dict[tuple[Obstacle, ...], ObstacleSet] = {}
 
+    def push_each(self, p: np.ndarray, obstacles: list[tuple[Obstacle, ...]]) -> np.ndarray:
+        """r_m for each point p_m (M, 2) and its own obstacle list, one call per distinct list."""
+        out = np.zeros_like(p)
+        groups: dict[tuple[Obstacle, ...], list[int]] = {}
+        for m, obs in enumerate(obstacles):
+            if obs:
+                groups.setdefault(obs, []).append(m)
+        for obs, rows in groups.items():
+            out[rows] = self.push(p[rows], obs)
+        return out
+
     def push(self, p: np.ndarray, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
         """r_i of eq. (18) for offset points p (M, 2) that all see `obstacles`."""
         if not obstacles:
@@ -69,22 +80,16 @@ class RobotController:
              neighbours: list[NeighbourView], t: float) -> np.ndarray:
         """(v_i, ω_i) for this tick (eq. 17 of u_i); updates I_i."""
         c = self.config.control
-        own_p = offset_point(np.asarray(pose, dtype=float)[None, :], c.offset)
-        own_push = self._pushes.push(own_p, obstacles)[0]
-        if neighbours:
-            poses = np.array([n.pose for n in neighbours], dtype=float)
-            nbr_p = offset_point(poses, c.offset)
-            nbr_push = np.vstack([self._pushes.push(nbr_p[m:m + 1], n.obstacles)
-                                  for m, n in enumerate(neighbours)])
-            if c.delay_compensation == "extrapolate":
-                nbr_p = nbr_p + np.array([n.velocity for n in neighbours]) * np.array(
-                    [n.age for n in neighbours])[:, None]
-            d_alpha = (None if self._d_alpha is None
-                       else np.array([self._d_alpha[n.id] for n in neighbours]))
-        else:
-            nbr_p = nbr_push = np.zeros((0, 2))
-            d_alpha = None if self._d_alpha is None else np.zeros(0)
-        u, self.integral = robot_velocity(own_p[0], self.integral, own_push, nbr_p, nbr_push,
+        poses = np.array([pose, *(n.pose for n in neighbours)], dtype=float)
+        p = offset_point(poses, c.offset)
+        push = self._pushes.push_each(p, [obstacles, *(n.obstacles for n in neighbours)])
+        nbr_p, nbr_push = p[1:], push[1:]
+        if neighbours and c.delay_compensation == "extrapolate":
+            ages = np.array([n.age for n in neighbours])
+            nbr_p = nbr_p + np.array([n.velocity for n in neighbours]) * ages[:, None]
+        d_alpha = (None if self._d_alpha is None
+                   else np.array([self._d_alpha[n.id] for n in neighbours], dtype=float))
+        u, self.integral = robot_velocity(p[0], self.integral, push[0], nbr_p, nbr_push,
                                           c.goal_at(t), self.params, self.dt, d_alpha)
         self.velocity = u
         return offset_velocity_to_unicycle(u[None, :], np.array([pose[2]]), c.offset,
