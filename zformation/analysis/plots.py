@@ -100,19 +100,20 @@ def _draw_shape(ax, xy: np.ndarray, pairs: np.ndarray) -> None:
 SWEEP_PANELS = (("shape_distortion", "shape distortion [m]"),
                 ("convergence_time", "convergence time [s] (±5 %)"),
                 ("min_inter_robot_distance", "min inter-robot distance [m]"),
-                ("collisions", "collisions"))
+                ("collisions", "collisions"),
+                ("barycenter_error", "barycentre error at the end [m]"))
 
 
 def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
     """The sweep's metrics against delay: one colour per loss, dashed with compensation.
 
     Each point is the mean over seeds; a run that never converged counts at its duration."""
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
     losses = sorted({r["loss"] for r in rows})
     comps = sorted({r["compensation"] for r in rows}, key=lambda c: c != "none")
     colours = plt.cm.viridis(np.linspace(0.0, 0.85, len(losses)))
     horizon = max((r["convergence_time"] or 0.0) for r in rows) or 1.0
-    for ax, (key, label) in zip(axes.flat, SWEEP_PANELS, strict=True):
+    for ax, (key, label) in zip(axes.flat, SWEEP_PANELS, strict=False):
         for colour, loss in zip(colours, losses, strict=True):
             for comp in comps:
                 sel = [r for r in rows if r["loss"] == loss and r["compensation"] == comp]
@@ -124,7 +125,10 @@ def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
         ax.set_xlabel("delay on every robot link [ms]")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=7, ncol=2)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    axes.flat[-1].axis("off")
+    axes.flat[-1].legend(handles, labels, loc="center", fontsize=9,
+                         title="mean over seeds; ○ no compensation, □ extrapolate")
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, out)
