@@ -25,7 +25,7 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
     config = parse_config(log.config)
     xy = log.poses[..., :2]
     pairs = judged_pairs(config, xy[-1])
-    fig, (ax_d, ax_xy) = plt.subplots(1, 2, figsize=(13, 5.2))
+    fig, (ax_d, ax_xy) = plt.subplots(1, 2, figsize=(15, 5.2))
     law = {"consensus": "consensus avoidance, law (20)",
            "individual": "individual avoidance, law (18)"}[config.control.avoidance]
     fig.suptitle(title or f"{config.scenario.name}: {len(log.ids)} robots, {law}, "
@@ -71,7 +71,7 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
     ax_xy.set_ylabel("y [m]")
     ax_xy.set_title("Trajectories of the robot centres")
     ax_xy.grid(alpha=0.3)
-    ax_xy.legend(fontsize=8, loc="best")
+    ax_xy.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return _save(fig, out)
 

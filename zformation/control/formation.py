@@ -99,13 +99,19 @@ def validate_template(config: Config) -> None:
                                                f"got {len(offsets)}")
     dist = desired_distances(config) + np.diag(np.full(n, np.inf))
     if n > 1 and dist.min() < 2.0 * config.world.robot_radius:
-        raise ConfigError("formation", f"two template offsets are {dist.min():.3g} m apart, "
-                                       f"closer than two robot radii")
+        i, j = np.unravel_index(np.argmin(dist), dist.shape)
+        key = "formation.offsets" if config.formation.offsets else "formation.spacing"
+        raise ConfigError(key, f"template places robots {config.ids[i]} and {config.ids[j]} "
+                               f"{dist.min():.3g} m apart, closer than two robot radii "
+                               f"({2.0 * config.world.robot_radius:g} m, world.robot_radius)")
     held = dist < config.control.interaction_range
     if n > 1 and not _connected(held):
+        needed = next(d for d in np.unique(dist[np.isfinite(dist)]) if _connected(dist <= d))
         raise ConfigError("control.interaction_range",
                           f"{config.control.interaction_range:g} m does not cover the "
-                          f"template's edges: the graph of pairs closer than it is split")
+                          f"template's edges: the graph of pairs closer than it is split "
+                          f"(it needs more than {needed:.3g} m, and pairs meant to be held "
+                          f"well inside it: φ_α fades out towards c)")
 
 
 def _connected(adjacency: np.ndarray) -> bool:

@@ -141,7 +141,7 @@ class State:
 
     velocity: the offset-point velocity u_i last commanded (for delay compensation);
     stamp: the sender's wall clock (s) when published; crc: CRC-32 of the map packed
-    without it, so that a corrupted state is rejected (optional for readers).
+    without it (last key), so that a corrupted state is rejected.
     """
 
     id: int
@@ -164,7 +164,9 @@ class State:
     def decode(cls, data: bytes) -> State:
         o = unpack(data)
         crc = o.pop("crc", None)
-        if crc is not None and crc != zlib.crc32(pack(o)):
+        if crc is None:
+            raise MessageError("no_crc")
+        if crc != zlib.crc32(pack(o)):
             raise MessageError("bad_crc")
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
                    _vector(o.get("pose"), 3, "pose"), _obstacles(o),

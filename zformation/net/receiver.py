@@ -88,7 +88,7 @@ class Receiver:
                 continue
             state = self.latest[rid]
             age = ages[rid] if ages is not None and rid in ages else now - state.t
-            if age > timeout:
+            if age > timeout + DUE_SLACK:
                 continue
             self.ages[rid].append(age)
             out.append(NeighbourView(rid, state.pose, state.obstacles, state.velocity, age))

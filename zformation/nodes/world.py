@@ -178,11 +178,11 @@ class WorldNode:
 
     def run(self) -> int:
         self.start()
-        self.bus.put(keys.world_key(self.fleet, "obstacles"),
-                     encode_obstacles(self.config.obstacles))
         if not self.wait_for_fleet():
             say("world", "no robot joined: nothing to run")
             return 1
+        self.bus.put(keys.world_key(self.fleet, "obstacles"),
+                     encode_obstacles(self.config.obstacles))
         say("world", f"{self.clock} run of {self.config.scenario.duration:g} s with robots "
                      f"{sorted(self.alive)}")
         self.publish_event("start", None, clock=self.clock, robots=sorted(self.alive))
@@ -233,6 +233,7 @@ class WorldNode:
             for rid, cmd in self.commands.items():
                 self.world.inputs[self.world.index(rid)] = cmd.cmd
             self.advance(self.dt, self.config.substeps)
+            self.world.t = (tick + 1) * self.dt  # as the batch simulation counts time
         self.tick = self.config.ticks
         return True
 
@@ -272,5 +273,6 @@ class WorldNode:
                     say("world", f"watchdog: no command from robot {rid} for {watchdog:g} s")
                     self.publish_event("watchdog", rid, silence=watchdog)
             self.advance(dt_physics, 1)
+            self.world.t = (step + 1) * dt_physics
         self.tick = self.config.ticks
         return True
