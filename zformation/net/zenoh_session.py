@@ -82,6 +82,7 @@ class Bus:
             raise ConnectionError(f"cannot open a Zenoh session: {exc}") from None
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self.sent = 0  # messages published through this bus
 
     def put(self, key: str, payload: bytes, reliable_block: bool = True) -> None:
         """Publish on `key`; publishers are declared once per key."""
@@ -95,6 +96,7 @@ class Bus:
                                                   express=True)
             self._publishers[key] = pub
         pub.put(payload)
+        self.sent += 1
 
     def subscribe(self, key_expr: str, sink: Sink) -> None:
         """Call sink(key, payload) for every sample on `key_expr` (on a Zenoh thread)."""

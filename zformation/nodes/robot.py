@@ -79,8 +79,8 @@ class RobotNode:
             if item is not None:
                 self.handle(item)
             self.maybe_resend()
-        say(self.role, f"exiting; rejected {self.rejected.total} messages "
-                       f"{self.rejected.to_dict()}")
+        say(self.role, f"exiting; sent {self.bus.sent} messages; rejected "
+                       f"{self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
 
     # -- input ----------------------------------------------------------------------------

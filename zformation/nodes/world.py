@@ -192,7 +192,8 @@ class WorldNode:
                            rejected=self.rejected.to_dict(), **self.timing())
         time.sleep(END_GRACE)  # let the "end" event reach everyone before the token goes
         say("world", f"{'finished' if finished else 'stopped'} at t = {self.world.t:.2f} s; "
-                     f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
+                     f"sent {self.bus.sent} messages; rejected {self.rejected.total} messages "
+                     f"{self.rejected.to_dict()}")
         return 0
 
     def timing(self) -> dict:
