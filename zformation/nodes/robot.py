@@ -41,7 +41,7 @@ class RobotNode:
         self.config, self.id, self.bus, self.stop = config, robot_id, bus, stop
         self.fleet = config.scenario.name
         self.role = f"robot {robot_id}"
-        self.inbox = Inbox()
+        self.inbox = Inbox(self.handle)
         self.rejected = Rejections()
         self.alive: set[int] = set()
         self.world_alive = False
@@ -74,11 +74,9 @@ class RobotNode:
     def run(self) -> int:
         self.start()
         say(self.role, "up, waiting for the world")
-        while not self.stop.is_set() and not self.done:
-            item = self.inbox.get(0.05)
-            if item is not None:
-                self.handle(item)
-            self.maybe_resend()
+        while not self.stop.wait(0.02) and not self.done:
+            with self.inbox.lock:
+                self.maybe_resend()
         say(self.role, f"exiting; sent {self.bus.sent} messages; rejected "
                        f"{self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
