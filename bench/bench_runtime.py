@@ -168,7 +168,7 @@ def main() -> None:
     print(f"bare Zenoh ping-pong, one way: p50 {pp['p50'] * 1e3:.3f} ms, "
           f"p99 {pp['p99'] * 1e3:.3f} ms", flush=True)
     lock_sizes = (4,) if args.quick else (4, 16)
-    real_sizes = (4,) if args.quick else (4, 16, 64)
+    real_sizes = (4,) if args.quick else (4, 16, 32, 64)
     for n in lock_sizes:
         row = launch(n, "lockstep", 30.0)
         rows.append(row)

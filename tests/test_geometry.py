@@ -237,3 +237,27 @@ def test_empty_set():
 @pytest.mark.parametrize("obstacle", MIXED)
 def test_obstacle_dict_round_trip(obstacle):
     assert obstacle_from_dict(obstacle.to_dict()) == obstacle
+
+
+def test_pruned_queries_agree_with_full_ones_within_range():
+    """Large sets skip far pairs (PRUNE_ABOVE): every pair nearer than `within` is exact."""
+    from zformation.control import geometry
+
+    rng = np.random.default_rng(7)
+    obstacles = [Circle(tuple(rng.uniform(-20, 20, 2)), float(rng.uniform(0.2, 1.0)))
+                 for _ in range(40)]
+    obstacles += [Segment((0.0, 0.0), (3.0, 1.0)),
+                  Polygon(((5.0, 5.0), (7.0, 5.0), (6.0, 8.0)))]
+    s = ObstacleSet(obstacles)
+    p = rng.uniform(-22, 22, size=(300, 2))
+    assert len(p) * len(s) > geometry.PRUNE_ABOVE
+    within = 1.5
+    full_clear, pruned_clear = s.clearance(p), s.clearance(p, within)
+    near = full_clear < within
+    assert near.any() and (~near).any()
+    np.testing.assert_allclose(pruned_clear[near], full_clear[near], atol=1e-12)
+    assert np.all(pruned_clear[~near] >= within - 1e-12)
+    full_q, pruned_q = s.closest_points(p), s.closest_points(p, within)
+    np.testing.assert_allclose(pruned_q[near], full_q[near], atol=1e-12)
+    far = np.linalg.norm(pruned_q - p[:, None, :], axis=-1)
+    assert np.all(far[~near] >= within - 1e-12)

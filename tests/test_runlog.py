@@ -58,7 +58,7 @@ def run_file(config, tmp_path_factory) -> Path:
 def long_run_file(tmp_path_factory) -> Path:
     """A run long enough to span several MCAP chunks (so a cut leaves complete ones)."""
     out = tmp_path_factory.mktemp("runs") / "fig5-20s.mcap"
-    run_batch(load_config(FIG5, ["scenario.duration=20"]), out)
+    run_batch(load_config(FIG5, ["scenario.duration=20"]), out, chunk_size=32 * 1024)
     return out
 
 

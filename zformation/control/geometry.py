@@ -62,16 +62,20 @@ def closest_point_on_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
     return a[None, :, :] + t[..., None] * ab[None, :, :]
 
 
-def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarray) -> np.ndarray:
-    """y + R (p − y)/‖p − y‖ for circles (C,) and points (N, 2) -> (N, C, 2).
+def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarray,
+                             paired: bool = False) -> np.ndarray:
+    """y + R (p − y)/‖p − y‖ for circles (C,) and points (N, 2) -> (N, C, 2); with `paired`,
+    point m and circle m only (N = C) -> (N, 2).
 
     A point at the exact centre takes the direction +x, so the result is always defined.
     """
-    delta = p[:, None, :] - center[None, :, :]
+    if not paired:
+        p, center, radius = p[:, None, :], center[None, :, :], radius[None, :]
+    delta = p - center
     norm = np.linalg.norm(delta, axis=-1)
     unit = np.where(norm[..., None] > 0.0, delta / np.where(norm > 0.0, norm, 1.0)[..., None],
                     np.array([1.0, 0.0]))
-    return center[None, :, :] + radius[None, :, None] * unit
+    return center + radius[..., None] * unit
 
 
 def _point_in_polygon(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -98,6 +102,7 @@ class ObstacleSet:
         self._circle_index = np.array([k for k, _ in circles], dtype=np.intp)
         self._circle_center = np.array([o.center for _, o in circles], dtype=float).reshape(-1, 2)
         self._circle_radius = np.array([o.radius for _, o in circles], dtype=float)
+        self._other_index = [k for k, o in enumerate(self.obstacles) if not isinstance(o, Circle)]
         starts, ends, owner = [], [], []
         self._polygons: list[tuple[int, np.ndarray]] = []
         for k, o in enumerate(self.obstacles):
@@ -148,10 +153,15 @@ class ObstacleSet:
         """
         n, k = len(p), len(self.obstacles)
         if within is not None and n * k > PRUNE_ABOVE:
-            centres, radii = self._bounds()
-            gap = np.linalg.norm(p[:, None, :] - centres[None], axis=-1) - radii[None, :]
+            gap = self._bound_gap(p)
             out = np.repeat(p[:, None, :] + np.array([FAR, 0.0]), k, axis=1)
-            for col in range(k):
+            rows, cols = np.nonzero(gap[:, self._circle_index] < within)
+            if len(rows):  # circles, all candidate pairs at once
+                circle = self._circle_index[cols]
+                out[rows, circle] = closest_point_on_circles(
+                    p[rows], self._circle_center[cols], self._circle_radius[cols],
+                    paired=True)
+            for col in self._other_index:
                 rows = np.flatnonzero(gap[:, col] < within)
                 if len(rows):
                     out[rows, col] = self._single(col).closest_points(p[rows])[:, 0]
@@ -179,10 +189,22 @@ class ObstacleSet:
             res[:, k] = _point_in_polygon(p, v)
         return res
 
+    def _bound_gap(self, p: np.ndarray) -> np.ndarray:
+        """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
+        centres, radii = self._bounds()
+        return np.linalg.norm(p[:, None, :] - centres[None], axis=-1) - radii[None, :]
+
     def clearance(self, p: np.ndarray, within: float | None = None) -> np.ndarray:
         """(N, K) signed distance from p_i to obstacle k's boundary: negative inside.
 
         With `within`, pairs farther than that may report any distance ≥ `within`.
         """
+        if within is not None and len(p) * len(self.obstacles) > PRUNE_ABOVE:
+            out = self._bound_gap(p)  # a circle's signed clearance is |p − c| − R
+            for col in self._other_index:
+                rows = np.flatnonzero(out[:, col] < within)
+                if len(rows):
+                    out[rows, col] = self._single(col).clearance(p[rows])[:, 0]
+            return out
         dist = np.linalg.norm(self.closest_points(p, within) - p[:, None, :], axis=-1)
         return np.where(self.inside(p), -dist, dist)

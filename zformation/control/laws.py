@@ -82,7 +82,7 @@ def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray
         pairs = pairs[gap < interaction_range]
     i_idx = np.concatenate([pairs[:, 0], pairs[:, 1]])
     j_idx = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.lexsort((j_idx, i_idx))
+    order = np.argsort(i_idx * n + j_idx)
     return i_idx[order], j_idx[order]
 
 

@@ -26,6 +26,8 @@ from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
 
+BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
+
 
 def seconds_to_ns(t: float) -> int:
     return int(round(t * 1e9))
@@ -72,8 +74,9 @@ def _robot_step(ctl: RobotController, receiver: Receiver, sense, states: list[St
     return ctl.step(sense.pose, sense.obstacles, receiver.views(t, None), t)
 
 
-def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResult:
-    """Simulate `config` and write its run log to `out`."""
+def run_batch(config: Config, out: str | Path, local: bool = False,
+              chunk_size: int = BATCH_CHUNK) -> BatchResult:
+    """Simulate `config` and write its run log to `out` (MCAP chunks of `chunk_size`)."""
     rng = np.random.default_rng(np.random.SeedSequence(config.scenario.seed).spawn(1)[0])
     world = World(config, rng)
     fleet_name = config.scenario.name
@@ -90,7 +93,7 @@ def run_batch(config: Config, out: str | Path, local: bool = False) -> BatchResu
     monitor = CollisionMonitor(config, world.obstacles)
     links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
     report_every = max(1, int(round(config.control.rate)))
-    with RunLogWriter(out, config.to_json()) as log:
+    with RunLogWriter(out, config.to_json(), chunk_size=chunk_size) as log:
         log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
         for k in range(config.ticks + 1):
             t = k * dt

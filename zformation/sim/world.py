@@ -57,8 +57,13 @@ class World:
             poses[:, :2] += self._rng.normal(0.0, w.pose_noise, size=(len(poses), 2))
             poses[:, 2] += self._rng.normal(0.0, w.heading_noise, size=len(poses))
         out = []
+        by_row: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
         for i in range(len(poses)):
-            seen = tuple(self.config.obstacles[k] for k in np.flatnonzero(visible[i]))
+            row = visible[i].tobytes()
+            seen = by_row.get(row)
+            if seen is None:
+                seen = by_row[row] = tuple(self.config.obstacles[k]
+                                           for k in np.flatnonzero(visible[i]))
             if self._noisy_obstacles:
                 seen = tuple(perturb_obstacle(o, self._rng, w.obstacle_noise) for o in seen)
             out.append(Reading(poses[i], seen, visible[i]))

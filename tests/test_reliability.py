@@ -1,0 +1,1108 @@
+"""Reliability (issue 6): crashes, malformed traffic, bad configuration and arguments.
+
+Every process of a test gets its own loopback port through ``network.world_listen``; tests
+synchronise on output lines and on what an observer session in the test process receives,
+always with deadlines; the ``processes`` fixture (conftest.py) stops whatever a test started.
+
+1. Crashes: a SIGKILLed robot is noticed by the world and stopped, and can rejoin; a
+   SIGKILLed world is noticed by every robot, which waits for a new one (or exits); a
+   SIGKILLed recorder leaves a truncated but readable file; a SIGTERMed launcher a
+   finalised one.
+2. Malformed traffic: a fuzzer floods every key the fleet subscribes to during a lockstep
+   run with messages that are each invalid in a way the receivers must detect; the run must
+   equal the batch simulation and every process must say what it rejected and why.
+3. Bad configuration and arguments: one line naming the problem, exit status 2, and no
+   Zenoh session (nor child process) opened first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import random
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import Processes, pid_alive
+
+from zformation.config import NetworkConfig
+from zformation.net.messages import Event, MessageError, Sense, Truth
+from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+from zformation.runlog import RunLogWriter, read_raw, read_run_log
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+FIG5 = CONFIGS / "paper_fig5.toml"
+FLEET = "paper"  # scenario.name of paper_fig5.toml
+IDS = (0, 1, 2, 3)
+RATE = 20.0  # control.rate of paper_fig5.toml
+DT = 1.0 / RATE
+STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
+DETECT = 1.0  # s: the issue's bound for noticing a crashed process
+TRAJECTORY_TOL = 1e-6  # m
+FUZZ_PER_KEY = 10_000
+REJECTED = re.compile(r"rejected (\d+) messages (\{.*\})")
+
+
+def zf(*args: str | Path) -> list[str]:
+    return [sys.executable, "-m", "zformation", *map(str, args)]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def net_set(port: int) -> list[str]:
+    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
+
+
+def pick_port() -> int:
+    """A free loopback port below the ephemeral range (as the conftest fixture picks it)."""
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
+    for _ in range(200):
+        port = rng.randrange(20000, 32000)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free loopback port found")
+
+
+def wait_listening(port: int, timeout: float) -> None:
+    """Poll until something accepts TCP connections on 127.0.0.1:port."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), 0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
+
+
+def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
+    """(N, {reason: count}) of a process's "rejected N messages {...}" line."""
+    matches = REJECTED.findall(text)
+    assert matches, f"{who} printed no 'rejected N messages {{...}}' line:\n{text[-3000:]}"
+    total, reasons = matches[-1]
+    counts = json.loads(reasons.replace("'", '"'))
+    assert int(total) == sum(counts.values()), (who, total, counts)
+    return int(total), counts
+
+
+def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap"):
+    out = directory / name
+    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
+                          timeout=120, cwd=directory)
+    assert done.returncode == 0, done.stderr
+    return read_run_log(out)
+
+
+def events_of(log) -> list[Event]:
+    out = []
+    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
+        with contextlib.suppress(MessageError):
+            out.append(Event.decode(data))
+    return out
+
+
+def assert_same_trajectory(run, batch) -> None:
+    np.testing.assert_array_equal(run.ticks, batch.ticks)
+    assert run.ids == batch.ids
+    assert not np.isnan(run.poses).any(), "a tick lacks the truth of some robot"
+    gap = np.abs(run.poses[..., :2] - batch.poses[..., :2])
+    worst = np.unravel_index(np.argmax(gap), gap.shape)
+    assert gap.max() <= TRAJECTORY_TOL, (
+        f"the run differs from batch by {gap.max():.3g} m at tick {run.ticks[worst[0]]}, "
+        f"robot {run.ids[worst[1]]}")
+
+
+class Observer:
+    """A Zenoh session in the test process that timestamps (monotonic) what the fleet
+    publishes: truth, events, commands and liveliness tokens."""
+
+    def __init__(self, port: int):
+        net = NetworkConfig(world_listen=(endpoint(port),))
+        self.bus = Bus(zenoh_config(net, NetOptions(), "observer"))
+        self.cond = threading.Condition()
+        self.truths: list[tuple[float, Truth]] = []
+        self.events: list[tuple[float, Event]] = []
+        self.cmds: list[tuple[float, str]] = []
+        self.tokens: set[str] = set()
+        self.token_changes: list[tuple[float, str, bool]] = []
+        self.bus.subscribe(f"zf/{FLEET}/world/truth", self._truth)
+        self.bus.subscribe(f"zf/{FLEET}/world/events", self._event)
+        self.bus.subscribe(f"zf/{FLEET}/robot/*/cmd", self._cmd)
+        self.bus.watch_liveliness(f"zf/{FLEET}/alive/**", self._token)
+
+    def _add(self, items: list, item) -> None:
+        with self.cond:
+            items.append((time.monotonic(), item))
+            self.cond.notify_all()
+
+    def _truth(self, key: str, payload: bytes) -> None:
+        with contextlib.suppress(MessageError):
+            self._add(self.truths, Truth.decode(payload))
+
+    def _event(self, key: str, payload: bytes) -> None:
+        with contextlib.suppress(MessageError):
+            self._add(self.events, Event.decode(payload))
+
+    def _cmd(self, key: str, payload: bytes) -> None:
+        self._add(self.cmds, key)
+
+    def _token(self, key: str, alive: bool) -> None:
+        with self.cond:
+            (self.tokens.add if alive else self.tokens.discard)(key)
+            self.token_changes.append((time.monotonic(), key, alive))
+            self.cond.notify_all()
+
+    def wait_for(self, what: str, predicate, timeout: float):
+        """The first truthy value of predicate() (called under the lock); fail after timeout."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while True:
+                value = predicate()
+                if value:
+                    return value
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    last = self.truths[-1][1].tick if self.truths else None
+                    kinds = [(e.kind, e.id) for _, e in self.events[-8:]]
+                    raise AssertionError(f"observer: {what} not seen within {timeout:g} s "
+                                         f"(last truth tick {last}, last events {kinds})")
+                self.cond.wait(min(left, 0.5))
+
+    def wait_tick(self, tick: int, timeout: float, after: float = 0.0) -> tuple[float, Truth]:
+        return self.wait_for(f"truth tick >= {tick}", lambda: next(
+            ((at, t) for at, t in self.truths if t.tick >= tick and at >= after), None), timeout)
+
+    def wait_event(self, kind: str, timeout: float, rid: int | None = None,
+                   after: float = 0.0) -> tuple[float, Event]:
+        return self.wait_for(f"event {kind!r} (id {rid})", lambda: next(
+            ((at, e) for at, e in self.events
+             if e.kind == kind and (rid is None or e.id == rid) and at >= after), None), timeout)
+
+    def last_tick(self) -> int:
+        with self.cond:
+            return self.truths[-1][1].tick if self.truths else -1
+
+    def close(self) -> None:
+        self.bus.close()
+
+    def __enter__(self) -> Observer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def pose_of(truth: Truth, rid: int) -> tuple[float, float, float]:
+    return tuple(truth.poses[truth.ids.index(rid)])
+
+
+# == 1. crashes ============================================================================
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock, capsys):
+    """SIGKILL robot 1: the world logs it gone within 1 s and freezes its pose, the others
+    go on; a new `zformation robot --id 1` joins again and moves; the run completes."""
+    victim = 1
+    duration = 40 if clock == "lockstep" else 10
+    sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
+    world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        obs.wait_event("start", STARTUP)
+        obs.wait_tick(40, STARTUP)
+
+        killed_at = time.monotonic()
+        robots[victim].popen.kill()
+        world.wait_line(rf"robot {victim} left: stopped", 10)
+        line_after = time.monotonic() - killed_at
+        left_at, left = obs.wait_event("left", 10, rid=victim, after=killed_at)
+        event_after = left_at - killed_at
+        assert robots[victim].wait(5) == -signal.SIGKILL
+
+        rejoined = processes.start(zf("robot", FIG5, "--id", victim, *sets), "robot again")
+        joined_at, joined = obs.wait_event("joined", STARTUP, rid=victim, after=killed_at)
+        with obs.cond:
+            frozen_ticks = [t for _, t in obs.truths if left.t + DT - 1e-9 <= t.t <= joined.t]
+        assert len(frozen_ticks) >= 3, f"too few ticks between left and joined: {frozen_ticks}"
+        frozen = pose_of(frozen_ticks[0], victim)
+        moved = {rid: pose_of(frozen_ticks[-1], rid) != pose_of(frozen_ticks[0], rid)
+                 for rid in IDS}
+        obs.wait_for(f"robot {victim} moving again", lambda: any(
+            pose_of(t, victim) != frozen for at, t in obs.truths if at > joined_at), STARTUP)
+        end_at, end = obs.wait_event("end", 120)
+
+    for truth in frozen_ticks:
+        assert pose_of(truth, victim) == frozen, (
+            f"robot {victim} moved at t = {truth.t:.2f} s after it left (t = {left.t:.2f} s)")
+    assert moved == {0: True, 1: False, 2: True, 3: True}, moved
+    assert end.detail["completed"] is True, end.detail
+    assert world.wait(30) == 0, world.text()
+    for rid in IDS:
+        if rid != victim:
+            assert robots[rid].wait(30) == 0, robots[rid].text()
+    assert rejoined.wait(30) == 0, rejoined.text()
+    with capsys.disabled():
+        print(f"\n[{clock}] robot {victim} SIGKILLed: world's 'left' line after "
+              f"{line_after * 1e3:.0f} ms, 'left' event after {event_after * 1e3:.0f} ms; "
+              f"frozen for {len(frozen_ticks)} ticks; rejoined {joined_at - killed_at:.1f} s "
+              f"after the kill")
+    assert line_after <= DETECT and event_after <= DETECT, (line_after, event_after)
+
+
+@pytest.mark.parametrize(("clock", "duration"), [("lockstep", 20), ("realtime", 6)])
+def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
+                                                               duration, capsys):
+    """SIGKILL the world: every robot says "world lost" within 1 s and sends no command;
+    a new world on the same port runs the scenario with all four robots to the end."""
+    sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
+    world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        obs.wait_event("start", STARTUP)
+        obs.wait_tick(30, STARTUP)
+
+        killed_at = time.monotonic()
+        world.popen.kill()
+        noticed = {}
+        for rid, robot in robots.items():
+            robot.wait_line(r"world lost: no more commands until it is back", 10)
+            noticed[rid] = time.monotonic() - killed_at
+        all_noticed = time.monotonic()
+        obs.wait_for("the world's token gone", lambda: f"zf/{FLEET}/alive/world"
+                     not in obs.tokens, 10)
+        with obs.cond:  # the observer still hears the robots directly
+            robot_tokens = {t for t in obs.tokens if "/alive/robot/" in t}
+        assert robot_tokens == {f"zf/{FLEET}/alive/robot/{i}" for i in IDS}, robot_tokens
+        assert world.wait(5) == -signal.SIGKILL
+
+        again = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world again")
+        back_at = obs.wait_for("a new world's token", lambda: next(
+            (at for at, key, alive in obs.token_changes if key == f"zf/{FLEET}/alive/world"
+             and alive and at > killed_at), None), STARTUP)
+        _, start = obs.wait_event("start", STARTUP, after=killed_at)
+        _, end = obs.wait_event("end", 120, after=killed_at)
+        silent = [at for at, _ in obs.cmds if all_noticed + 0.1 < at < back_at]
+    assert back_at - all_noticed > 0.3, "no window to watch for commands in"
+    assert not silent, f"{len(silent)} commands while no world was up"
+    assert start.detail["robots"] == list(IDS), start.detail
+    assert end.detail["completed"] is True, end.detail
+    assert again.wait(30) == 0, again.text()
+    for robot in robots.values():
+        assert robot.wait(30) == 0, robot.text()
+        assert "world is up" in robot.text().split("world lost", 1)[1], robot.text()
+    with capsys.disabled():
+        print(f"\n[{clock}] world SIGKILLed: robots said 'world lost' after "
+              + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in noticed.items())
+              + f"; no command for {back_at - all_noticed:.1f} s until the new world")
+    assert max(noticed.values()) <= DETECT, noticed
+
+
+def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port, capsys):
+    sets = ["--set", "scenario.duration=30", "--set", "runtime.on_world_lost=exit",
+            *net_set(free_port)]
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        obs.wait_tick(30, STARTUP)
+        killed_at = time.monotonic()
+        world.popen.kill()
+        exited = {}
+        for rid, robot in robots.items():
+            assert robot.wait(10) == 0, robot.text()
+            exited[rid] = time.monotonic() - killed_at
+            assert "world lost" in robot.text(), robot.text()
+            rejected_line(robot.text(), f"robot {rid}")
+    with capsys.disabled():
+        print("\n[on_world_lost=exit] robots exited (status 0) after "
+              + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in exited.items()))
+    assert max(exited.values()) <= 2 * DETECT, exited
+
+
+def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, free_port,
+                                                                    tmp_path, capsys):
+    """SIGKILL the recorder mid-run: `analyze` reads the file up to its last flushed chunk
+    (at most about a second lost) and says it is truncated."""
+    sets = ["--set", "scenario.duration=8", *net_set(free_port)]
+    out = tmp_path / "killed.mcap"
+    world = processes.start(zf("world", FIG5, "--clock", "realtime", "--expect-recorder",
+                               *sets), "world")
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
+        recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
+        robots = [processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS]
+        obs.wait_tick(int(4.0 * RATE), STARTUP)
+        killed_at = time.monotonic()
+        recorder.popen.kill()
+        tick_at_kill = obs.last_tick()
+        obs.wait_event("end", 60)
+        seen = {t.tick: (at, t) for at, t in obs.truths}
+    assert recorder.wait(5) == -signal.SIGKILL
+    assert world.wait(30) == 0, world.text()
+    for robot in robots:
+        assert robot.wait(30) == 0, robot.text()
+
+    log = read_run_log(out)
+    assert log.truncated
+    ticks = log.ticks.tolist()
+    assert ticks == list(range(ticks[0], ticks[-1] + 1)), "a gap in the recorded truth"
+    assert ticks[0] == 0
+    for row, tick in enumerate(ticks):  # everything recorded is what the world sent
+        _, truth = seen[tick]
+        np.testing.assert_array_equal(log.poses[row], np.array(truth.poses))
+    lost_sim = (tick_at_kill - ticks[-1]) / RATE
+    lost_wall = killed_at - seen[ticks[-1]][0]
+    assert {f"zf/{FLEET}/robot/{i}/cmd" for i in IDS} <= set(log.raw.messages)
+
+    text = subprocess.run(zf("analyze", out), capture_output=True, text=True, timeout=60)
+    assert text.returncode == 0, text.stderr
+    assert "truncated" in text.stdout, text.stdout
+    as_json = subprocess.run(zf("analyze", out, "--json"), capture_output=True, text=True,
+                             timeout=60)
+    assert as_json.returncode == 0, as_json.stderr
+    assert json.loads(as_json.stdout)["truncated"] is True
+    with capsys.disabled():
+        print(f"\nrecorder SIGKILLed at tick {tick_at_kill}: the file holds ticks "
+              f"0..{ticks[-1]}, {lost_sim:.2f} s of simulated time and {lost_wall:.2f} s of "
+              f"wall-clock time lost")
+    assert lost_wall <= 1.5, (lost_sim, lost_wall)
+
+
+def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path):
+    from mcap.reader import make_reader
+
+    sets = ["--set", "scenario.duration=30", *net_set(free_port)]
+    out = tmp_path / "launched.mcap"
+    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", "realtime", *sets),
+                             "launch", cwd=tmp_path)
+    pids = {}
+    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
+        match = launch.wait_line(rf"^\[launch \d+\] started {role}: pid (\d+)$", STARTUP)
+        pids[role] = int(match[1])
+        processes.adopt(pids[role])
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        obs.wait_tick(int(2.0 * RATE), STARTUP)
+    launch.popen.send_signal(signal.SIGTERM)
+    code = launch.wait(60)
+    assert code in (0, 130), launch.text()
+    for role, pid in pids.items():
+        assert not pid_alive(pid), f"{role} (pid {pid}) outlived the launcher"
+    text = subprocess.run(zf("analyze", out), capture_output=True, text=True, timeout=60)
+    assert text.returncode == 0, text.stderr
+    assert "truncated" not in text.stdout, text.stdout
+    as_json = subprocess.run(zf("analyze", out, "--json"), capture_output=True, text=True,
+                             timeout=60)
+    assert json.loads(as_json.stdout)["truncated"] is False
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None
+    log = read_run_log(out)
+    assert not log.truncated
+    assert "zformation.recorder" in log.raw.metadata
+
+
+# == 2. malformed traffic ==================================================================
+
+FUZZER = r'''
+"""A rogue Zenoh peer: floods every key the fleet subscribes to with messages that are
+each invalid in a way the receivers must detect. One JSON line on stdout at the end.
+
+argv: ENDPOINT FLEET IDS PER_KEY SEED
+"""
+import json
+import math
+import random
+import sys
+import threading
+import time
+import zlib
+
+import msgpack
+import zenoh
+
+from zformation.config import NetworkConfig
+from zformation.net.messages import Event, MessageError
+from zformation.net.zenoh_session import NetOptions, zenoh_config
+
+ENDPOINT, FLEET, IDS_TEXT, PER_KEY, SEED = sys.argv[1:6]
+IDS = [int(i) for i in IDS_TEXT.split(",")]
+PER_KEY = int(PER_KEY)
+rng = random.Random(int(SEED))
+FAR = 10**4  # ticks ahead of the world's: no receiver may take them
+PAST = 10  # past ticks are at least this far behind the world's
+
+
+def pack(obj):
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def circle():
+    return {"type": "circle", "center": [3.8, -1.8], "radius": 0.4}
+
+
+def sense(rid, tick=0):
+    return {"v": 1, "id": rid, "tick": tick, "t": tick / 20.0, "pose": [0.0, 1.0, 0.0],
+            "obstacles": [circle()], "clock": "lockstep", "members": list(IDS)}
+
+
+def state(rid, tick=0):
+    body = {"v": 1, "id": rid, "tick": tick, "t": tick / 20.0, "seq": tick + 1,
+            "pose": [1.5, 0.4, 0.3], "obstacles": [circle()], "velocity": [0.1, 0.0],
+            "stamp": time.time()}
+    body["crc"] = zlib.crc32(pack(body))
+    return body
+
+
+def cmd(rid, tick=0):
+    return {"v": 1, "id": rid, "tick": tick, "t": tick / 20.0, "cmd": [0.3, 0.1]}
+
+
+def event(rid=0):
+    return {"v": 1, "t": 1.0, "kind": rng.choice(["end", "start", "left", "collision"]),
+            "id": 1, "detail": {}}
+
+
+def impair(rid=0):
+    return {"v": 1, "links": None, "change": {"loss": 0.5}}
+
+
+BUILD = {"sense": sense, "state": state, "cmd": cmd, "events": event, "impair": impair}
+NONFINITE = [math.nan, math.inf, -math.inf]
+BAD_VERSIONS = [2, 0, -1, "1", None, 1.5, 2**40]  # not 1.0 or True: those equal 1
+FLOATS = {"sense": ["t"], "state": ["t", "stamp"], "cmd": ["t"], "events": ["t"]}
+INTS = {"sense": ["id", "tick"], "state": ["id", "tick", "seq"], "cmd": ["id", "tick"]}
+VECTORS = {"sense": ["pose"], "state": ["pose", "velocity"], "cmd": ["cmd"]}
+BAD_CHANGES = [{"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1}, {"delay": -1.0},
+               {"loss": math.nan}, {"clear": "yes"}, {"reorder": 0.5}, {"reorder_gap": 0},
+               {"range": -3.0}, {"jitter": "10 parsecs"}, {"loss": math.inf}]
+COMMON = ["random_bytes", "truncated", "not_a_map", "bad_version", "missing_field",
+          "wrong_type", "non_finite", "huge_array"]
+SPECIFIC = {"sense": ["id_mismatch", "past_tick", "bad_obstacle", "bad_clock", "bad_members"],
+            "state": ["id_mismatch", "past_tick", "future_tick", "bad_crc", "no_crc",
+                      "bad_obstacle", "huge_obstacles"],
+            "cmd": ["id_mismatch", "past_tick", "future_tick", "huge_value"],
+            "events": ["bad_kind", "bad_detail"],
+            "impair": ["bad_links", "bad_change_type", "bad_change"]}
+
+
+def huge(big):
+    return [None] * (2**20 + 1 if big else rng.choice([1000, 5000, 20000]))
+
+
+def reseal(kind, body):
+    """A state's CRC recomputed after a mutation, so that only the mutation is wrong."""
+    if kind == "state":
+        body.pop("crc", None)
+        body["crc"] = zlib.crc32(pack(body))
+    return body
+
+
+def entry(kind, rid, other):
+    """(category, payload bytes or a function of the world's tick giving them)."""
+    cat = rng.choice(COMMON + SPECIFIC[kind] * 2)
+    if cat == "huge_array" and rng.random() > 0.2:  # keep the volume sane
+        cat = "not_a_map"
+    b = BUILD[kind](rid)
+    if cat == "random_bytes":
+        return cat, rng.randbytes(rng.randrange(0, 64))
+    if cat == "truncated":
+        data = pack(b)
+        return cat, data[:rng.randrange(0, len(data))]
+    if cat == "not_a_map":
+        return cat, pack(rng.choice([[1, 2, 3], 7, "state", None, 1.5, b"\x81\xa1v\x01", [b]]))
+    if cat == "bad_version":
+        if rng.random() < 0.2:
+            del b["v"]
+        else:
+            b["v"] = rng.choice(BAD_VERSIONS)
+        return cat, pack(reseal(kind, b))
+    if cat == "missing_field":
+        del b[rng.choice([k for k in b if k not in ("v", "crc", "detail", "id", "links")])]
+        return cat, pack(reseal(kind, b))
+    if cat == "wrong_type":
+        if kind == "impair":
+            b["change"] = rng.choice(["loss", 1, None, [1]])
+        elif kind == "events":
+            field = rng.choice(["t", "kind", "detail", "id"])
+            b[field] = {"t": "1.0", "kind": 7, "detail": [1], "id": "one"}[field]
+        else:
+            field = rng.choice(FLOATS[kind] + INTS[kind] + VECTORS[kind])
+            if field in INTS[kind]:
+                b[field] = rng.choice([1.0, True, "1", None, -1, [1]])
+            elif field in FLOATS[kind]:
+                b[field] = rng.choice(["1.0", True, None, [1.0]])
+            else:
+                n = len(b[field])
+                b[field] = rng.choice([["x"] * n, [True] * n, [0.0] * (n + 1), [0.0], "0,0",
+                                       {"x": 0}, None])
+        return cat, pack(reseal(kind, b))
+    if cat == "non_finite":
+        if kind == "impair":
+            b["change"] = {rng.choice(["loss", "delay", "range"]): rng.choice(NONFINITE)}
+            if b["change"].get("range") == math.inf:
+                b["change"] = {"range": math.nan}
+            return "bad_change", pack(b)  # well-formed: only its content is wrong
+        fields = FLOATS[kind] + VECTORS.get(kind, [])
+        if kind in ("sense", "state"):
+            fields = fields + ["obstacles"]
+        field, bad = rng.choice(fields), rng.choice(NONFINITE)
+        if field == "obstacles":
+            b["obstacles"] = [{"type": "circle", "center": [bad, 0.0], "radius": 0.4}]
+        elif field in FLOATS[kind]:
+            b[field] = bad
+        else:
+            b[field] = list(b[field])
+            b[field][rng.randrange(len(b[field]))] = bad
+        return cat, pack(reseal(kind, b))
+    if cat == "huge_array":
+        big = rng.random() < 0.02
+        if kind == "impair":
+            b["links"] = huge(big)
+        elif kind == "events":
+            b[rng.choice(["kind", "t"])] = huge(big)
+        elif kind == "sense" and rng.random() < 0.3:
+            b["members"] = list(range(70000))
+        else:
+            b[rng.choice(VECTORS[kind])] = huge(big)
+        return cat, pack(reseal(kind, b))
+    if cat == "huge_obstacles":
+        b["obstacles"] = [circle()] * 1025
+        return cat, pack(reseal(kind, b))
+    if cat == "id_mismatch":
+        b["id"] = other
+        return cat, pack(reseal(kind, b))
+    if cat in ("past_tick", "future_tick"):
+        def at(tick, build=BUILD[kind], past=cat == "past_tick"):
+            if past:
+                k = rng.randrange(0, max(1, tick - PAST))
+            else:
+                k = tick + FAR + rng.choice([0, 1, 10**6, 2**40, 2**62])
+            return pack(build(rid, k))
+        return cat, at
+    if cat == "bad_crc":
+        b["crc"] = (b["crc"] + 1 + rng.randrange(1000)) % 2**32
+        return cat, pack(b)
+    if cat == "no_crc":
+        del b["crc"]
+        return cat, pack(b)
+    if cat == "bad_obstacle":
+        b["obstacles"] = [rng.choice([
+            {"type": "circle", "center": [0.0, 0.0], "radius": rng.choice([0.0, -1.0])},
+            {"type": "triangle", "center": [0.0, 0.0], "radius": 1.0},
+            {"type": "polygon", "vertices": [[0.0, 0.0], [1.0, 0.0]]},
+            {"type": "polygon", "vertices": [[0.0, 0.0]] * 300},
+            {"type": "segment", "start": [0.0, 0.0, 0.0], "end": [1.0, 1.0]},
+            {"type": "circle", "center": [0.0], "radius": 1.0},
+            "circle", [1, 2], None])]
+        return cat, pack(reseal(kind, b))
+    if cat == "bad_clock":
+        b["clock"] = rng.choice(["wallclock", "", None, 1, "LOCKSTEP"])
+        return cat, pack(b)
+    if cat == "bad_members":
+        b["members"] = rng.choice([[-1], ["0"], [True, 1], "0,1", None, [0.5], {"0": 1}])
+        return cat, pack(b)
+    if cat == "huge_value":
+        b["cmd"] = rng.choice([[1e308, 0.0], [0.0, -1e308]])
+        b["tick"] = rng.choice([10**6, 2**62])
+        return cat, pack(b)
+    if cat == "bad_kind":
+        b["kind"] = rng.choice([None, 1, ["end"], {"end": 1}, b"end", True])
+        return cat, pack(b)
+    if cat == "bad_detail":
+        b["kind"] = "end"
+        b["detail"] = rng.choice(["completed", [1], 1, None, True])
+        return cat, pack(b)
+    if cat == "bad_links":
+        b["links"] = rng.choice([[[0]], [[0, "1"]], [[True, 1]], "all", [0, 1], [[0, 1, 2]],
+                                 [[0.0, 1.0]], {"0": 1}, 1])
+        return cat, pack(b)
+    if cat == "bad_change_type":
+        b["change"] = rng.choice(["loss=1", 1.5, [["loss", 1]], None, True])
+        return cat, pack(b)
+    if cat == "bad_change":
+        b["change"] = dict(rng.choice(BAD_CHANGES))
+        return cat, pack(b)
+    raise AssertionError(cat)
+
+
+def main():
+    t0 = time.monotonic()
+    targets = [(f"zf/{FLEET}/robot/{rid}/{kind}", kind, rid)
+               for rid in IDS for kind in ("sense", "state", "cmd")]
+    targets += [(f"zf/{FLEET}/world/events", "events", 0),
+                (f"zf/{FLEET}/control/impair", "impair", 0)]
+    corpus = {key: [entry(kind, rid, rng.choice([i for i in IDS if i != rid]))
+                    for _ in range(PER_KEY)] for key, kind, rid in targets}
+    cond = threading.Condition()
+    seen = {"tick": -1, "end": False, "tokens": set()}
+
+    def on_truth(sample):
+        try:
+            tick = msgpack.unpackb(sample.payload.to_bytes())["tick"]
+        except Exception:
+            return
+        with cond:
+            seen["tick"] = max(seen["tick"], tick)
+            cond.notify_all()
+
+    def on_event(sample):
+        try:
+            ev = Event.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        if ev.kind == "end" and "ticks" in ev.detail:
+            with cond:
+                seen["end"] = True
+                cond.notify_all()
+
+    def on_token(sample):
+        with cond:
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen["tokens"].add(key)
+            else:
+                seen["tokens"].discard(key)
+            cond.notify_all()
+
+    def wait(predicate, timeout):
+        with cond:
+            return cond.wait_for(predicate, timeout)
+
+    session = zenoh.open(zenoh_config(NetworkConfig(world_listen=(ENDPOINT,)), NetOptions(),
+                                      "fuzzer"))
+    declared = []
+    try:
+        declared.append(session.declare_subscriber(f"zf/{FLEET}/world/truth", on_truth))
+        declared.append(session.declare_subscriber(f"zf/{FLEET}/world/events", on_event))
+        declared.append(session.liveliness().declare_subscriber(f"zf/{FLEET}/alive/**",
+                                                                on_token, history=True))
+        publishers = {}
+        for key, _, _ in targets:  # batched (not express): a flood, not control traffic
+            publishers[key] = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE, express=False)
+        declared.extend(publishers.values())
+        want = {f"zf/{FLEET}/alive/world"} | {f"zf/{FLEET}/alive/robot/{i}" for i in IDS}
+        if not wait(lambda: want <= seen["tokens"], 60):
+            print(json.dumps({"error": f"fleet not seen: {sorted(seen['tokens'])}"}), flush=True)
+            return 1
+        print(f"fuzzer ready: corpus built in {time.monotonic() - t0:.1f} s", flush=True)
+        if not wait(lambda: seen["tick"] >= 2 * PAST, 120):
+            print(json.dumps({"error": "the run did not start"}), flush=True)
+            return 1
+        first_tick = seen["tick"]
+        sent = {key: {} for key in corpus}
+        started = time.monotonic()
+        rounds = 0
+        for n in range(PER_KEY):
+            if seen["end"]:
+                break
+            for key, _, _ in targets:
+                cat, payload = corpus[key][n]
+                if callable(payload):
+                    payload = payload(seen["tick"])
+                publishers[key].put(payload)
+                sent[key][cat] = sent[key].get(cat, 0) + 1
+            rounds = n + 1
+        print(json.dumps({"sent": sent, "rounds": rounds, "first_tick": first_tick,
+                          "last_tick": seen["tick"], "ended_before": seen["end"],
+                          "seconds": time.monotonic() - started}), flush=True)
+        wait(lambda: seen["end"], 300)
+    finally:
+        for item in reversed(declared):
+            item.undeclare()
+        session.close()
+    return 0
+
+
+sys.exit(main())
+'''
+
+
+@dataclass
+class FuzzRun:
+    sent: dict[str, dict[str, int]]
+    summary: dict
+    world: str  # stderr texts
+    robots: dict[int, str]
+    recorder: str
+    codes: dict[str, int]
+    log: object  # RunLog
+    batch: object  # RunLog
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (0 once it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_unless_deadlocked(main, watched, timeout: float, idle: float = 5.0) -> None:
+    """Wait for `main` to exit; fail early if no process in `watched` uses any CPU for
+    `idle` seconds meanwhile (a lockstep run that makes progress never rests that long)."""
+    deadline = time.monotonic() + timeout
+    last, quiet_since = None, time.monotonic()
+    while True:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            main.popen.wait(0.5)
+            return
+        used = sum(cpu_seconds(p.pid) for p in watched)
+        if last is None or used - last > 0.05:
+            last, quiet_since = used, time.monotonic()
+        elif time.monotonic() - quiet_since > idle:
+            tails = "\n".join(f"{p.name}: {p.text().splitlines()[-1:]}" for p in watched)
+            raise AssertionError(f"deadlock: {main.name} still runs but no process used CPU "
+                                 f"for {idle:g} s; last lines:\n{tails}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{main.name} did not exit within {timeout:g} s")
+
+
+def fuzz_total(sent: dict[str, dict[str, int]], key: str, skip: tuple[str, ...] = ()) -> int:
+    return sum(n for cat, n in sent.get(key, {}).items() if cat not in skip)
+
+
+@pytest.fixture(scope="module")
+def fuzz_run(tmp_path_factory) -> FuzzRun:
+    """One lockstep run of paper_fig5 (10 s) under the fuzzer, and its batch reference."""
+    tmp = tmp_path_factory.mktemp("fuzz")
+    port = pick_port()
+    sets = ["--set", "scenario.duration=10", *net_set(port)]
+    batch = batch_log(tmp, sets[:2])
+    script = tmp / "fuzzer.py"
+    script.write_text(FUZZER)
+    out = tmp / "fuzzed.mcap"
+    procs = Processes()
+    try:
+        world = procs.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder",
+                               *sets), "world")
+        wait_listening(port, STARTUP)
+        fuzzer = procs.start([sys.executable, str(script), endpoint(port), FLEET,
+                              ",".join(map(str, IDS)), str(FUZZ_PER_KEY), "6"], "fuzzer")
+        robots = {i: procs.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
+        recorder = procs.start(zf("record", FIG5, "--out", out, *sets), "recorder")
+        summary_line = fuzzer.wait_line(r"^\{.*\}$", 240, stream="stdout")[0]
+        wait_unless_deadlocked(world, [world, recorder, fuzzer, *robots.values()], 240)
+        codes = {"world": world.wait(10)}
+        codes.update({f"robot {i}": r.wait(60) for i, r in robots.items()})
+        codes["recorder"] = recorder.wait(60)
+        codes["fuzzer"] = fuzzer.wait(60)
+        summary = json.loads(summary_line)
+        assert "error" not in summary, summary
+        return FuzzRun(summary["sent"], summary, world.text(),
+                       {i: r.text() for i, r in robots.items()}, recorder.text(), codes,
+                       read_run_log(out), batch)
+    finally:
+        procs.cleanup()
+
+
+@pytest.mark.slow
+def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run, capsys):
+    sent, summary = fuzz_run.sent, fuzz_run.summary
+    keys = [f"zf/{FLEET}/robot/{i}/{leaf}" for i in IDS for leaf in ("sense", "state", "cmd")]
+    keys += [f"zf/{FLEET}/world/events", f"zf/{FLEET}/control/impair"]
+    for key in keys:
+        assert fuzz_total(sent, key) >= FUZZ_PER_KEY, (key, sent.get(key))
+    assert not summary["ended_before"], "the run ended before the fuzzer was done"
+    assert fuzz_run.codes == dict.fromkeys(fuzz_run.codes, 0), fuzz_run.codes
+    end = [e for e in events_of(fuzz_run.log) if e.kind == "end"]
+    assert len(end) == 1 and end[0].detail["completed"] is True, end
+    assert not fuzz_run.log.truncated
+    assert_same_trajectory(fuzz_run.log, fuzz_run.batch)
+    with capsys.disabled():
+        print(f"\nfuzzer: {sum(fuzz_total(sent, k) for k in sent)} messages to {len(sent)} "
+              f"keys in {summary['seconds']:.1f} s, during ticks {summary['first_tick']}.."
+              f"{summary['last_tick']}")
+
+
+@pytest.mark.slow
+def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run, capsys):
+    sent = fuzz_run.sent
+    impair, events = f"zf/{FLEET}/control/impair", f"zf/{FLEET}/world/events"
+    # The world must reject every command the fuzzer sent and every malformed impair;
+    # a few genuine commands for a tick just passed (re-sent by a robot) come on top.
+    must = sum(fuzz_total(sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
+    must += fuzz_total(sent, impair, skip=("bad_change",))
+    total, reasons = rejected_line(fuzz_run.world, "world")
+    assert must <= total <= must + 2000, (must, total, reasons)
+    for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
+                   "id_mismatch", "wrong_tick"):
+        assert reasons.get(reason, 0) > 0, (reason, reasons)
+    end = next(e for e in events_of(fuzz_run.log) if e.kind == "end")
+    assert end.detail["rejected"] == reasons, (end.detail["rejected"], reasons)
+
+    report = [f"world: {total} {reasons}"]
+    for rid, text in fuzz_run.robots.items():
+        # A robot silently drops states of ticks it is done with (genuine re-sends look the
+        # same) and its own id looped back; everything else the fuzzer sent it must count.
+        must = fuzz_total(sent, f"zf/{FLEET}/robot/{rid}/sense")
+        must += fuzz_total(sent, events) + fuzz_total(sent, impair)
+        for j in IDS:
+            skip = ("past_tick",) if j != rid else ("past_tick", "future_tick")
+            must += fuzz_total(sent, f"zf/{FLEET}/robot/{j}/state", skip)
+        most = must + sum(sent[f"zf/{FLEET}/robot/{j}/state"].get("past_tick", 0) for j in IDS)
+        total, reasons = rejected_line(text, f"robot {rid}")
+        assert must <= total <= most + 200, (rid, must, total, most, reasons)
+        for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
+                       "id_mismatch", "old_tick", "future_tick", "bad_crc", "no_crc",
+                       "bad_obstacle", "bad_impair"):
+            assert reasons.get(reason, 0) > 0, (rid, reason, reasons)
+        report.append(f"robot {rid}: {total} {reasons}")
+    with capsys.disabled():
+        print("\nrejected:\n  " + "\n  ".join(report))
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "the recorder does not report rejections: RecorderNode.run (zformation/nodes/recorder.py) "
+    "writes every payload and prints only 'received N messages, wrote M'; it never decodes "
+    "or counts malformed ones"))
+def test_fuzzed_recorder_reports_what_it_rejected(fuzz_run):
+    total, reasons = rejected_line(fuzz_run.recorder, "recorder")
+    assert total > 0, reasons
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "WorldNode._impair (zformation/nodes/world.py) checks only the shape of an impair "
+    "(Impair.decode), not its change: {'loss': 1.5} and the like are printed and logged as "
+    "'impair' events that never took effect (every robot rejects them as bad_impair)"))
+def test_fuzzed_world_rejects_impairs_with_an_invalid_change(fuzz_run):
+    logged = [e for e in events_of(fuzz_run.log) if e.kind == "impair"]
+    assert not logged, f"{len(logged)} invalid link changes logged as impair events"
+    total, _ = rejected_line(fuzz_run.world, "world")
+    must = sum(fuzz_total(fuzz_run.sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
+    assert total >= must + fuzz_total(fuzz_run.sent, f"zf/{FLEET}/control/impair")
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "RobotNode._on_sense (zformation/nodes/robot.py) takes a sense of any later tick: one "
+    "forged sense for tick 10**6 becomes the robot's current tick, every genuine sense after "
+    "it is rejected as old_tick, and the lockstep world waits for that robot for ever"))
+def test_sense_from_the_far_future_is_rejected(processes, free_port):
+    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
+    wait_listening(free_port, STARTUP)
+    with Observer(free_port) as obs:
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        _, truth = obs.wait_tick(20, STARTUP)
+        forged = Sense(1, 10**6, 10**6 * DT, pose_of(truth, 1), (), "lockstep", IDS)
+        obs.bus.put(f"zf/{FLEET}/robot/1/sense", forged.encode())
+        obs.wait_tick(truth.tick + 60, 8.0)
+        _, end = obs.wait_event("end", 60)
+    assert end.detail["completed"] is True
+    assert world.wait(30) == 0
+    assert robots[1].wait(30) == 0
+    assert rejected_line(robots[1].text(), "robot 1")[1].get("future_tick", 0) >= 1
+
+
+def _log_with(tmp_path: Path, source: Path, extra: list[tuple[str, bytes]]) -> Path:
+    """The run log `source` with `extra` messages appended (at the end of the run)."""
+    raw = read_raw(source)
+    out = tmp_path / "tampered.mcap"
+    last = max(t for items in raw.messages.values() for t, _ in items)
+    with RunLogWriter(out, raw.metadata["zformation.config"]["json"]) as log:
+        for topic, items in raw.messages.items():
+            for t, data in items:
+                log.write(topic, t, data)
+        for n, (topic, data) in enumerate(extra):
+            log.write(topic, last + n + 1, data)
+    return out
+
+
+@pytest.fixture(scope="module")
+def batch_file(tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("batch")
+    batch_log(tmp, ["--set", "scenario.duration=10"])
+    return tmp / "batch.mcap"
+
+
+def _p(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+LINKS = f"zf/{FLEET}/robot/0/links"
+TRUTH = f"zf/{FLEET}/world/truth"
+TAMPER = {
+    "garbage_everywhere": [(TRUTH, b"\xc1\x00"), (TRUTH, _p([1, 2])), (LINKS, b""),
+                           (TRUTH, _p({"v": 2, "t": 1.0, "tick": 3, "ids": [0], "poses": []})),
+                           (TRUTH, _p({"v": 1, "t": 1.0, "tick": 5000, "ids": [0],
+                                       "poses": [[float("nan"), 0.0, 0.0]]})),
+                           (f"zf/{FLEET}/world/events", _p({"v": 1, "kind": 3})),
+                           (f"zf/{FLEET}/world/obstacles", _p({"v": 1, "obstacles": 7}))],
+    "links_of_wrong_types": [(LINKS, _p({"v": 1, "id": 0, "t": 1.0,
+                                         "links": {"1": {"received": "x", "dropped": 1}}}))],
+    "links_without_delay_std": [(LINKS, _p({"v": 1, "id": 0, "t": 1.0, "links": {
+        "1": {"received": 3, "delay_mean": 0.1}}}))],
+    "truth_of_a_tick_after_the_run": [(TRUTH, _p({"v": 1, "t": 5e4, "tick": 10**6,
+                                                  "ids": list(IDS),
+                                                  "poses": [[0.0, 0.0, 0.0]] * 4}))],
+    "truth_of_an_unknown_robot": [(TRUTH, _p({"v": 1, "t": 5e4, "tick": 10**6, "ids": [99],
+                                              "poses": [[0.0, 0.0, 0.0]]}))],
+}
+ANALYZE_BUGS = {
+    "links_of_wrong_types": "format_summary (zformation/analysis/metrics.py) does arithmetic "
+    "on unvalidated /links values: {'received': 'x'} raises TypeError, `analyze` dies with a "
+    "traceback",
+    "links_without_delay_std": "format_summary indexes st['delay_std'] whenever delay_mean is "
+    "set: a report without it raises KeyError, `analyze` dies with a traceback",
+    "truth_of_a_tick_after_the_run": "read_run_log (zformation/runlog.py) takes truth of any "
+    "tick: one message for tick 10**6 (> scenario.duration × control.rate) becomes the run's "
+    "final pose and changes every metric",
+    "truth_of_an_unknown_robot": "read_run_log takes truth of ids that are not in the stored "
+    "config: robot 99 becomes a column of NaN, and a tick after the run is added",
+}
+
+
+@pytest.mark.parametrize("case", [
+    pytest.param(name, marks=[pytest.mark.xfail(strict=True, reason=ANALYZE_BUGS[name])]
+                 if name in ANALYZE_BUGS else []) for name in TAMPER])
+def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file, tmp_path):
+    """The recorder stores whatever reached it; `analyze` must skip what is malformed."""
+    from zformation.cli import main
+
+    def analyze(path: Path) -> tuple[int, str, str]:
+        stdout, stderr = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            code = main(["analyze", str(path), "--json"])
+        return code, stdout.getvalue(), stderr.getvalue()
+
+    clean = analyze(batch_file)
+    assert clean[0] == 0, clean
+    code, out, err = analyze(_log_with(tmp_path, batch_file, TAMPER[case]))
+    assert code == 0, err
+    text = subprocess.run(zf("analyze", _log_with(tmp_path, batch_file, TAMPER[case])),
+                          capture_output=True, text=True, timeout=60)
+    assert text.returncode == 0, text.stderr
+    tampered, reference = json.loads(out), json.loads(clean[1])
+    tampered.pop("links"), reference.pop("links")
+    assert tampered == reference
+
+
+# == 3. bad configuration and arguments ====================================================
+
+# Runs a command with zenoh.open and subprocess.Popen replaced by tripwires: a command that
+# opens a session (or starts a child) before rejecting its input exits 97 (or 98).
+GUARDED = r'''
+import subprocess
+import sys
+
+import zenoh
+
+
+def no_session(*args, **kwargs):
+    print("GUARD: a Zenoh session was opened", file=sys.stderr, flush=True)
+    sys.exit(97)
+
+
+class NoChild(subprocess.Popen):
+    def __init__(self, args, *rest, **kwargs):
+        print(f"GUARD: a process was started: {args}", file=sys.stderr, flush=True)
+        sys.exit(98)
+
+
+zenoh.open = no_session
+subprocess.Popen = NoChild
+from zformation.cli import main  # noqa: E402
+
+sys.exit(main(sys.argv[1:]))
+'''
+
+BAD_CONFIG = {  # --set value -> the key the error line must name
+    'network.world_listen=["tcp/nohost"]': "network.world_listen",
+    'network.connect=["tcp/127.0.0.1:70000"]': "network.connect",
+    'network.listen=["tcp/127.0.0.1:70000"]': "network.listen",
+    'network.mode="mesh"': "network.mode",
+    "network.bogus=1": "network.bogus",
+    "links.loss=1.5": "links.loss",
+    'links.distribution="cauchy"': "links.distribution",
+    "links.bogus=1": "links.bogus",
+    'formation.shape="star"': "formation.shape",
+}
+BAD_ARGS = {  # command-line network options -> the option the error line must name
+    "--connect notanendpoint": "--connect",
+    "--listen notanendpoint": "--listen",
+    "--connect tcp/127.0.0.1:70000": "--connect",
+    "--mode mesh": "--mode",
+}
+ARGPARSE_USAGE = (
+    "build_parser (zformation/cli.py) uses stock argparse, whose error() prints the whole "
+    "usage block (5 lines) before 'zformation world: error: argument --mode: invalid "
+    "choice', though cli.py promises one line for bad arguments too")
+LAUNCH_SPAWNS = (
+    "Launcher.run (zformation/nodes/launch.py) starts the world before anything checks "
+    "--connect/--listen: the world child exits 2, and the launcher then waits 15 s for it and "
+    "exits 1 (--connect), or starts the recorder and robots and dies on the bad --listen in "
+    "its own zenoh_config, leaving those five children running")
+
+
+def _command(name: str, out: Path) -> list[str]:
+    return {"sim": ["sim", str(FIG5), "--out", str(out)],
+            "world": ["world", str(FIG5)],
+            "robot": ["robot", str(FIG5), "--id", "0"],
+            "record": ["record", str(FIG5), "--out", str(out)],
+            "launch": ["launch", str(FIG5), "--out", str(out)]}[name]
+
+
+def _bad_input_cases():
+    for command in ("sim", "world", "robot", "record", "launch"):
+        for value, key in BAD_CONFIG.items():
+            yield pytest.param(command, ["--set", value], key, id=f"{command}-{value}")
+        if command == "sim":
+            continue  # sim opens no network: it has no network options
+        for args, key in BAD_ARGS.items():
+            marks = []
+            if args.startswith("--mode"):
+                marks = [pytest.mark.xfail(strict=True, reason=ARGPARSE_USAGE)]
+            elif command == "launch":
+                marks = [pytest.mark.xfail(strict=True, reason=LAUNCH_SPAWNS)]
+            yield pytest.param(command, args.split(), key, id=f"{command}-{args}", marks=marks)
+
+
+@pytest.mark.parametrize(("command", "extra", "key"), list(_bad_input_cases()))
+def test_bad_input_is_one_line_and_status_2_before_any_session(command, extra, key, free_port,
+                                                               tmp_path):
+    out = tmp_path / "never.mcap"
+    done = subprocess.run([sys.executable, "-c", GUARDED, *_command(command, out),
+                           *net_set(free_port), *extra], capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path)
+    lines = done.stderr.splitlines()
+    assert "GUARD" not in done.stderr, done.stderr
+    assert done.returncode == 2, (done.returncode, done.stderr)
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith(f"zformation {command}: error: "), lines
+    assert key in lines[0], lines
+    assert done.stdout == ""
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
