@@ -138,22 +138,24 @@ class Launcher:
         recorder = [c for c in self.children if c.role == "recorder"]
         others = [c for c in self.children if c.role != "recorder"]
         for group in (others, recorder):
-            if self.stop.is_set():
-                for c in group:
-                    _signal(c, signal.SIGTERM)
-            deadline = Deadline(STOP_TIMEOUT)
-            for c in group:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    c.process.wait(max(0.1, deadline.left()))
+            if not self.stop.is_set():
+                _wait_all(group, STOP_TIMEOUT)
             for c in group:
                 if c.process.poll() is None:
                     _signal(c, signal.SIGTERM)
-                    try:
-                        c.process.wait(STOP_TIMEOUT)
-                    except subprocess.TimeoutExpired:
-                        say("launch", f"{c.role} (pid {c.pid}) does not stop: killing it")
-                        _signal(c, signal.SIGKILL)
-                        c.process.wait()
+            for c in _wait_all(group, STOP_TIMEOUT):
+                say("launch", f"{c.role} (pid {c.pid}) does not stop: killing it")
+                _signal(c, signal.SIGKILL)
+                c.process.wait()
+
+
+def _wait_all(children: list[Child], timeout: float) -> list[Child]:
+    """Wait up to `timeout` for all of them together; return those still running."""
+    deadline = Deadline(timeout)
+    for c in children:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            c.process.wait(max(0.0, deadline.left()))
+    return [c for c in children if c.process.poll() is None]
 
 
 def _signal(child: Child, signum: int) -> None:

@@ -54,6 +54,7 @@ class RobotNode:
         self.receiver = Receiver(self.config, self.id)
         self.arrived: dict[int, set[int]] = {}  # lockstep: tick -> ids whose state came
         self.early: list[tuple[State, bytes]] = []  # lockstep: came before our own sense
+        self.unread: dict[str, bytes] = {}  # real time, perfect links: latest state per key
         self.sense: Sense | None = None  # the tick being worked on
         self.own_state: bytes | None = None
         self.cmd_sent_for: int | None = None
@@ -91,7 +92,10 @@ class RobotNode:
             if leaf == "sense":
                 self._on_sense(Sense.decode(item.payload))
             elif leaf == "state":
-                self._on_state(item.key, item.payload)
+                if self._coalesce():
+                    self.unread[item.key] = item.payload  # decoded when a command needs it
+                else:
+                    self._on_state(item.key, item.payload)
             elif leaf == "events":
                 self._on_event(Event.decode(item.payload))
             elif leaf == "impair":
@@ -160,6 +164,21 @@ class RobotNode:
             del self.arrived[tick]
         self.try_command()
 
+    def _coalesce(self) -> bool:
+        """Real time over perfect links: only each robot's latest state can matter, so
+        states wait undecoded and a backlog costs nothing (links with impairments see
+        every message)."""
+        return (self.sense is not None and self.sense.clock == "realtime"
+                and self.receiver.perfect)
+
+    def _read_unread(self) -> None:
+        unread, self.unread = self.unread, {}
+        for key, payload in unread.items():
+            try:
+                self._on_state(key, payload)
+            except MessageError as exc:
+                self.rejected.add(exc.reason)
+
     def _on_state(self, key: str, payload: bytes) -> None:
         state = State.decode(payload)
         parsed = keys.parse_robot_key(key)
@@ -209,6 +228,7 @@ class RobotNode:
             self.receiver.deliver(sense.t)
             views = self.receiver.views(sense.t, members)
         else:
+            self._read_unread()
             self.receiver.deliver(time.monotonic())
             wall = time.time()
             ages = {rid: max(0.0, wall - s.stamp) for rid, s in self.receiver.latest.items()}
