@@ -103,6 +103,11 @@ def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
     return int(total), counts
 
 
+def _p(obj) -> bytes:
+    """msgpack, as the wire has it."""
+    return msgpack.packb(obj, use_bin_type=True)
+
+
 def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap"):
     out = directory / name
     done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
@@ -750,7 +755,6 @@ class FuzzRun:
     summary: dict
     world: str  # stderr texts
     robots: dict[int, str]
-    recorder: str
     codes: dict[str, int]
     log: object  # RunLog
     batch: object  # RunLog
@@ -825,7 +829,7 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         summary = json.loads(summary_line)
         assert "error" not in summary, summary
         return FuzzRun(summary["sent"], summary, world.text(),
-                       {i: r.text() for i, r in robots.items()}, recorder.text(), codes,
+                       {i: r.text() for i, r in robots.items()}, codes,
                        read_run_log(out), batch)
     finally:
         procs.cleanup()
@@ -900,27 +904,61 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run, capsys):
         print("\nrejected:\n  " + "\n  ".join(report))
 
 
-@pytest.mark.slow
+MALFORMED = [  # (leaf key, payload): each one invalid for whoever reads that key
+    ("robot/0/state", b"\xc1garbage"), ("robot/1/cmd", _p({"v": 2, "id": 1})),
+    ("robot/2/sense", _p([1, 2, 3])), ("world/events", _p({"v": 1, "kind": 7})),
+    ("control/impair", _p({"v": 1, "change": "loss=1"})), ("world/truth", b""),
+]
+
+
 @pytest.mark.xfail(strict=True, reason=(
     "the recorder does not report rejections: RecorderNode.run (zformation/nodes/recorder.py) "
     "writes every payload and prints only 'received N messages, wrote M'; it never decodes "
     "or counts malformed ones"))
-def test_fuzzed_recorder_reports_what_it_rejected(fuzz_run):
-    total, reasons = rejected_line(fuzz_run.recorder, "recorder")
-    assert total > 0, reasons
+def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
+    sets = net_set(free_port)
+    out = tmp_path / "malformed.mcap"
+    processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
+    wait_listening(free_port, STARTUP)
+    recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
+    recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
+    with Observer(free_port) as obs:
+        obs.wait_for("the recorder's token", lambda: f"zf/{FLEET}/alive/recorder" in obs.tokens,
+                     STARTUP)
+        for leaf, payload in MALFORMED:
+            obs.bus.put(f"zf/{FLEET}/{leaf}", payload)
+        obs.bus.put(f"zf/{FLEET}/world/events", Event(0.0, "end", None, {}).encode())
+        assert recorder.wait(30) == 0, recorder.text()  # the end event finalises the file
+    recorded = read_raw(out).messages
+    for leaf, payload in MALFORMED:
+        assert (payload in [d for _, d in recorded[f"zf/{FLEET}/{leaf}"]]), leaf
+    total, reasons = rejected_line(recorder.text(), "recorder")
+    assert total >= len(MALFORMED), reasons
 
 
-@pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "WorldNode._impair (zformation/nodes/world.py) checks only the shape of an impair "
     "(Impair.decode), not its change: {'loss': 1.5} and the like are printed and logged as "
-    "'impair' events that never took effect (every robot rejects them as bad_impair)"))
-def test_fuzzed_world_rejects_impairs_with_an_invalid_change(fuzz_run):
-    logged = [e for e in events_of(fuzz_run.log) if e.kind == "impair"]
-    assert not logged, f"{len(logged)} invalid link changes logged as impair events"
-    total, _ = rejected_line(fuzz_run.world, "world")
-    must = sum(fuzz_total(fuzz_run.sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
-    assert total >= must + fuzz_total(fuzz_run.sent, f"zf/{FLEET}/control/impair")
+    "'impair' events of link changes that never happen (every robot rejects them as "
+    "bad_impair); apply_change(LinkParams(), change) there would reject them"))
+def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
+    sets = net_set(free_port)
+    world = processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
+    wait_listening(free_port, STARTUP)
+    key = f"zf/{FLEET}/control/impair"
+    with Observer(free_port) as obs:
+        obs.wait_for("the world's token", lambda: f"zf/{FLEET}/alive/world" in obs.tokens,
+                     STARTUP)
+        for change in ({"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1},
+                       {"delay": -1.0}, {"loss": float("nan")}):
+            obs.bus.put(key, _p({"v": 1, "links": None, "change": change}))
+        obs.bus.put(key, _p({"v": 1, "links": None, "change": {"clear": True}}))  # a marker
+        obs.wait_for("the marker's impair event", lambda: any(
+            e.kind == "impair" and e.detail.get("change") == {"clear": True}
+            for _, e in obs.events), STARTUP)
+        logged = [e.detail.get("change") for _, e in obs.events if e.kind == "impair"]
+    assert logged == [{"clear": True}], f"invalid link changes logged: {logged}"
+    assert "bogus" not in world.text(), world.text()
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -964,10 +1002,6 @@ def batch_file(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("batch")
     batch_log(tmp, ["--set", "scenario.duration=10"])
     return tmp / "batch.mcap"
-
-
-def _p(obj) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
 
 
 LINKS = f"zf/{FLEET}/robot/0/links"

@@ -191,8 +191,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
         raise ConfigError("--id", f"robot {args.id} is not in the fleet {list(config.ids)}",
                           args.config)
     stop = stop_event()
-    # the robot publishes from Zenoh callbacks: never block there (lockstep re-sends)
-    with open_bus(config, _net_options(args), "robot", block=False) as bus:
+    with open_bus(config, _net_options(args), "robot") as bus:
         return RobotNode(config, args.id, bus, stop).run()
 
 

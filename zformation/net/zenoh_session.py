@@ -75,7 +75,7 @@ LivenessSink = Callable[[str, bool], None]
 class Bus:
     """One Zenoh session of a node; a context manager that undeclares everything on exit."""
 
-    def __init__(self, config: zenoh.Config, block_when_congested: bool = True):
+    def __init__(self, config: zenoh.Config):
         try:
             self._session = zenoh.open(config)
         except Exception as exc:
@@ -83,16 +83,16 @@ class Bus:
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.sent = 0  # messages published through this bus
-        # a node that publishes from Zenoh callbacks must not block there: it drops instead
-        self._congestion = (zenoh.CongestionControl.BLOCK if block_when_congested
-                            else zenoh.CongestionControl.DROP)
+
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish on `key`; publishers are declared once per key."""
         pub = self._publishers.get(key)
         if pub is None:
             # express: sent at once, not batched (control messages are small and urgent)
-            pub = self._session.declare_publisher(key, congestion_control=self._congestion,
+            # block, never drop: the run log must lose nothing
+            pub = self._session.declare_publisher(key,
+                                                  congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE,
                                                   express=True)
             self._publishers[key] = pub

@@ -94,8 +94,8 @@ def say(role: str, message: str) -> None:
     print(f"[{role} {os.getpid()}] {message}", file=sys.stderr, flush=True)
 
 
-def open_bus(config: Config, options: NetOptions, role: str, block: bool = True) -> Bus:
-    return Bus(zenoh_config(config.network, options, role), block_when_congested=block)
+def open_bus(config: Config, options: NetOptions, role: str) -> Bus:
+    return Bus(zenoh_config(config.network, options, role))
 
 
 class Deadline:

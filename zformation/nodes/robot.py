@@ -194,9 +194,9 @@ class RobotNode:
         if sense is not None and sense.clock == "realtime":
             self.receiver.offer(state, payload, time.monotonic(), np.array(sense.pose[:2]))
             return
-        # lockstep (or before the first sense): one arrival per (robot, tick)
+        # lockstep, or before our first sense: one arrival per (robot, tick)
         current = -1 if sense is None else sense.tick
-        if state.tick > current + FUTURE_TICKS:
+        if sense is not None and state.tick > current + FUTURE_TICKS:
             self.rejected.add("future_tick")
             return
         if state.tick < current:
@@ -205,7 +205,11 @@ class RobotNode:
         if state.id in arrived:
             return
         arrived.add(state.id)
-        if sense is not None and state.tick == current:
+        if sense is None and len(self.arrived) > FUTURE_TICKS + 1:  # joining a running world
+            oldest = min(self.arrived)
+            del self.arrived[oldest]
+            self.early = [(s, p) for s, p in self.early if s.tick != oldest]
+        if state.tick == current:
             self.receiver.offer(state, payload, state.t, np.array(sense.pose[:2]))
         else:
             self.early.append((state, payload))  # offered once our sense of its tick comes
