@@ -162,13 +162,15 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default="bench/results/runtime.json")
     parser.add_argument("--quick", action="store_true", help="shorter runs, fewer sizes")
+    parser.add_argument("--lockstep", default="4,16", help="robot counts for lockstep")
+    parser.add_argument("--realtime", default="4,16,32,64", help="robot counts for real time")
     args = parser.parse_args()
     rows = []
     pp = ping_pong()
     print(f"bare Zenoh ping-pong, one way: p50 {pp['p50'] * 1e3:.3f} ms, "
           f"p99 {pp['p99'] * 1e3:.3f} ms", flush=True)
-    lock_sizes = (4,) if args.quick else (4, 16)
-    real_sizes = (4,) if args.quick else (4, 16, 32, 64)
+    lock_sizes = (4,) if args.quick else tuple(int(n) for n in args.lockstep.split(",") if n)
+    real_sizes = (4,) if args.quick else tuple(int(n) for n in args.realtime.split(",") if n)
     for n in lock_sizes:
         row = launch(n, "lockstep", 30.0)
         rows.append(row)

@@ -32,8 +32,15 @@ def _net_args(p: argparse.ArgumentParser) -> None:
                    help="a Zenoh json5 config file; --connect/--listen/--mode override it")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose errors are one line (no usage block) and exit with status 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="zformation",
         description="Consensus formation control of unicycle robots over Zenoh.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -209,11 +216,13 @@ def cmd_record(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
+    from zformation.net.zenoh_session import zenoh_config
     from zformation.nodes.common import stop_event
     from zformation.nodes.launch import Launcher
     from zformation.runlog import read_run_log
 
     config = load_config(args.config, args.overrides)
+    zenoh_config(config.network, _net_options(args), "world")  # bad endpoints: before any child
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()

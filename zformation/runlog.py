@@ -169,6 +169,7 @@ def read_run_log(path: str | Path) -> RunLog:
     try:
         config = json.loads(meta["json"])
         fleet = config["scenario"]["name"]
+        last_tick = int(round(config["scenario"]["duration"] * config["control"]["rate"]))
     except (ValueError, KeyError, TypeError):
         raise RunLogError(f"{path}: unreadable {CONFIG_METADATA} metadata") from None
     truth_msgs = raw.messages.get(f"zf/{fleet}/world/truth", [])
@@ -178,7 +179,8 @@ def read_run_log(path: str | Path) -> RunLog:
             truth = Truth.decode(data)
         except MessageError:
             continue
-        by_tick.setdefault(truth.tick, truth)
+        if truth.tick <= last_tick:  # a tick after the run's end is not the run's
+            by_tick.setdefault(truth.tick, truth)
     if not by_tick:
         raise RunLogError(f"{path}: no ground truth in the log"
                           + (" (the file is truncated)" if raw.truncated else ""))

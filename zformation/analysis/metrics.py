@@ -130,7 +130,7 @@ def link_diagnostics(log: RunLog) -> dict[str, dict] | None:
         if not isinstance(links, dict) or not isinstance(receiver, int):
             continue
         for sender, stats in links.items():
-            if isinstance(stats, dict):
+            if isinstance(stats, dict) and _valid_link_stats(stats):
                 out[f"{sender}->{receiver}"] = stats
     return dict(sorted(out.items())) or None
 
@@ -164,6 +164,20 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
     return smallest, onsets
 
 
+LINK_COUNTS = ("received", "dropped", "duplicated", "reordered", "corrupted")
+LINK_TIMES = ("delay_mean", "delay_std", "age_mean", "age_p95", "age_max")
+
+
+def _valid_link_stats(stats: dict) -> bool:
+    """A /links entry with integer counters and numeric (or null) times; others are skipped."""
+    counts_ok = all(isinstance(stats.get(k), int) and not isinstance(stats.get(k), bool)
+                    for k in LINK_COUNTS)
+    times_ok = all(stats.get(k) is None or (isinstance(stats.get(k), int | float)
+                                            and not isinstance(stats.get(k), bool))
+                   for k in LINK_TIMES)
+    return counts_ok and times_ok
+
+
 def format_summary(m: Metrics) -> str:
     """The human-readable summary `zformation analyze` prints."""
     lines = [f"robots {m.robots}, duration {m.duration:.2f} s"]
@@ -195,7 +209,7 @@ def format_summary(m: Metrics) -> str:
             dropped = 100.0 * (st.get("dropped") or 0) / received if received else 0.0
             ages = "/".join("-" if st.get(k) is None else f"{1e3 * st[k]:.0f}"
                             for k in ("age_mean", "age_p95", "age_max"))
-            delay = ("-" if st.get("delay_mean") is None
+            delay = ("-" if st.get("delay_mean") is None or st.get("delay_std") is None
                      else f"{1e3 * st['delay_mean']:.0f}±{1e3 * st['delay_std']:.0f}")
             lines.append(f"  {name}: {received}, {dropped:.1f} %, {st.get('duplicated')}, "
                          f"{st.get('reordered')}, {st.get('corrupted')}, {delay}, {ages}")

@@ -25,27 +25,20 @@ class Item:
 
 
 class Inbox:
-    """What Zenoh callbacks deliver to a node: queued for the node's own thread, or, with a
-    `handler`, handled at once on the callback's thread under the inbox's lock (one thread
-    wake-up less per message: lower latency)."""
+    """A thread-safe queue that Zenoh callbacks fill and the node's own thread drains.
 
-    def __init__(self, handler=None) -> None:
+    Nodes never handle messages (nor publish) on Zenoh's callback threads: a put there can
+    wait on the delivery to the node's own subscribers, whose thread would be waiting for
+    the same node — a deadlock seen under a flood of messages."""
+
+    def __init__(self) -> None:
         self._queue: queue.Queue[Item] = queue.Queue()
-        self._handler = handler
-        self.lock = threading.Lock()
-
-    def _take(self, item: Item) -> None:
-        if self._handler is None:
-            self._queue.put(item)
-        else:
-            with self.lock:
-                self._handler(item)
 
     def sample(self, key: str, payload: bytes) -> None:
-        self._take(Item(key, payload))
+        self._queue.put(Item(key, payload))
 
     def liveliness(self, key: str, alive: bool) -> None:
-        self._take(Item(key, alive=alive))
+        self._queue.put(Item(key, alive=alive))
 
     def get(self, timeout: float) -> Item | None:
         try:

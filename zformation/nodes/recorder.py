@@ -8,6 +8,7 @@ written counts are printed and stored as metadata ``zformation.recorder``.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -15,12 +16,25 @@ from pathlib import Path
 
 from zformation.config import Config
 from zformation.net import keys
-from zformation.net.messages import Event, MessageError
+from zformation.net.messages import (
+    Command,
+    Event,
+    Impair,
+    LinkReport,
+    MessageError,
+    Sense,
+    State,
+    Truth,
+    decode_obstacles,
+)
 from zformation.net.zenoh_session import Bus
-from zformation.nodes.common import Deadline, Inbox, say
+from zformation.nodes.common import Deadline, Inbox, Rejections, say
 from zformation.runlog import RunLogWriter
 
 FLUSH_EVERY = 1.0  # s
+DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
+            "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
+            "obstacles": decode_obstacles, "impair": Impair.decode}
 END_GRACE = 0.5  # s to keep recording after the world's "end" event
 
 
@@ -30,6 +44,7 @@ class RecorderNode:
         self.fleet = config.scenario.name
         self.inbox = Inbox()
         self.received = 0
+        self.rejected = Rejections()  # malformed messages: still written, as they came
 
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
@@ -41,22 +56,34 @@ class RecorderNode:
             while not self.stop.is_set() and (end is None or not end.passed()):
                 item = self.inbox.get(min(0.1, max(flush.left(), 0.0)))
                 if item is not None:
-                    self.received += 1
-                    log.write(item.key, time.time_ns(), item.payload)
+                    self._take(log, item)
                     if end is None and self._is_end(item):
                         end = Deadline(END_GRACE)
                 if flush.passed():
                     log.flush()
                     flush = Deadline(FLUSH_EVERY)
             while (item := self.inbox.get_nowait()) is not None:
-                self.received += 1
-                log.write(item.key, time.time_ns(), item.payload)
+                self._take(log, item)
             log.add_metadata("zformation.recorder", {
                 "received": str(self.received), "written": str(log.written),
-                "pid": str(os.getpid())})
+                "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})
             written = log.written
-        say("recorder", f"received {self.received} messages, wrote {written} to {self.out}")
+        say("recorder", f"received {self.received} messages, wrote {written} to {self.out}; "
+                        f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
+
+    def _take(self, log: RunLogWriter, item) -> None:
+        """Write what came, as it came; count what does not decode as its key says."""
+        self.received += 1
+        log.write(item.key, time.time_ns(), item.payload)
+        decode = DECODERS.get(item.key.rsplit("/", 1)[-1])
+        if decode is None:
+            self.rejected.add("unknown_key")
+            return
+        try:
+            decode(item.payload)
+        except MessageError as exc:
+            self.rejected.add(exc.reason)
 
     def _is_end(self, item) -> bool:
         if item.key != keys.world_key(self.fleet, "events"):

@@ -41,7 +41,7 @@ class RobotNode:
         self.config, self.id, self.bus, self.stop = config, robot_id, bus, stop
         self.fleet = config.scenario.name
         self.role = f"robot {robot_id}"
-        self.inbox = Inbox(self.handle)
+        self.inbox = Inbox()
         self.rejected = Rejections()
         self.alive: set[int] = set()
         self.world_alive = False
@@ -75,9 +75,12 @@ class RobotNode:
     def run(self) -> int:
         self.start()
         say(self.role, "up, waiting for the world")
-        while not self.stop.wait(0.02) and not self.done:
-            with self.inbox.lock:
-                self.maybe_resend()
+        while not self.stop.is_set() and not self.done:
+            item = self.inbox.get(0.02)
+            while item is not None:  # all that has come, then the timers
+                self.handle(item)
+                item = self.inbox.get_nowait()
+            self.maybe_resend()
         say(self.role, f"exiting; sent {self.bus.sent} messages; rejected "
                        f"{self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
@@ -152,6 +155,9 @@ class RobotNode:
             return
         if current is not None and sense.tick < current.tick:
             self.rejected.add("old_tick")
+            return
+        if current is not None and sense.tick > current.tick + FUTURE_TICKS * 20:
+            self.rejected.add("future_tick")  # a world jumps one tick at a time
             return
         self.sense = sense
         self.seq += 1

@@ -14,7 +14,9 @@ import time
 import numpy as np
 
 from zformation.config import Config
+from zformation.errors import ConfigError
 from zformation.net import keys
+from zformation.net.links import LinkParams, apply_change
 from zformation.net.messages import (
     Command,
     Event,
@@ -96,8 +98,12 @@ class WorldNode:
         """Log a live link change as an event (the robots apply it on their side)."""
         try:
             impair = Impair.decode(payload)
+            apply_change(LinkParams(), impair.change)  # the robots' own validation
         except MessageError as exc:
             self.rejected.add(exc.reason)
+            return
+        except ConfigError:
+            self.rejected.add("bad_impair")
             return
         say("world", f"links {impair.links or 'all'} changed: {impair.change}")
         self.publish_event("impair", None, links=impair.links, change=impair.change)
