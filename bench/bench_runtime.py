@@ -140,7 +140,8 @@ def launch(n: int, clock: str, duration: float) -> dict:
         raw = read_raw(out)
         truth = raw.messages["zf/bench/world/truth"]
         end = [msgpack.unpackb(d) for _, d in raw.messages["zf/bench/world/events"]]
-        end = [e for e in end if e["kind"] == "end"][-1]["detail"]
+        ends = [e for e in end if e["kind"] == "end"]
+        end = ends[-1]["detail"] if ends else {}  # an overloaded run may lose it: say so
     span = (truth[-1][0] - truth[0][0]) / 1e9
     by_role: dict[str, list[dict]] = {}
     for u in usage.values():
@@ -151,6 +152,8 @@ def launch(n: int, clock: str, duration: float) -> dict:
                 for role, us in by_role.items()}
     row = {"robots": n, "clock": clock, "ticks": len(truth) - 1, "wall_s": wall,
            "ticks_per_second": (len(truth) - 1) / span, "processes": per_role}
+    row["end_event_recorded"] = bool(end)
+    row["recorder"] = raw.metadata.get("zformation.recorder")
     if clock == "realtime":
         row["latency"] = end.get("latency")
         row["missed_periods"] = end.get("missed_periods")
@@ -179,6 +182,10 @@ def main() -> None:
         row = launch(n, "realtime", 10.0 if args.quick else 30.0)
         rows.append(row)
         lat = row["latency"]
+        if lat is None:
+            print(f"realtime {n:3d} robots: the world's end event never reached the log "
+                  f"(overloaded); recorder {row['recorder']}", flush=True)
+            continue
         print(f"realtime {n:3d} robots: latency p50 {lat['p50'] * 1e3:.2f} ms "
               f"({lat['p50'] / pp['p50']:.0f}x ping-pong), p99 {lat['p99'] * 1e3:.2f} ms, "
               f"max {lat['max'] * 1e3:.1f} ms; missed {row['missed_periods']} of "
