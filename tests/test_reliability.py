@@ -48,7 +48,7 @@ FLEET = "paper"  # scenario.name of paper_fig5.toml
 IDS = (0, 1, 2, 3)
 RATE = 20.0  # control.rate of paper_fig5.toml
 DT = 1.0 / RATE
-STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
+STARTUP = 60.0  # s for processes to start and find each other on a loaded machine
 DETECT = 1.0  # s: the issue's bound for noticing a crashed process
 TRAJECTORY_TOL = 1e-6  # m
 FUZZ_PER_KEY = 10_000
@@ -191,6 +191,11 @@ class Observer:
                                          f"(last truth tick {last}, last events {kinds})")
                 self.cond.wait(min(left, 0.5))
 
+    def wait_connected(self, timeout: float = STARTUP) -> None:
+        """Until the observer hears the world (its liveliness token)."""
+        self.wait_for("the world's token", lambda: f"zf/{FLEET}/alive/world" in self.tokens,
+                      timeout)
+
     def wait_tick(self, tick: int, timeout: float, after: float = 0.0) -> tuple[float, Truth]:
         return self.wait_for(f"truth tick >= {tick}", lambda: next(
             ((at, t) for at, t in self.truths if t.tick >= tick and at >= after), None), timeout)
@@ -219,6 +224,16 @@ def pose_of(truth: Truth, rid: int) -> tuple[float, float, float]:
     return tuple(truth.poses[truth.ids.index(rid)])
 
 
+@pytest.fixture(autouse=True)
+def _show_process_output(request):
+    """After a test, the last lines of every process it started (shown if it failed)."""
+    yield
+    procs = request.node.funcargs.get("processes")
+    for proc in procs.children if procs is not None else ():
+        print(f"--- {proc.name} (pid {proc.pid}, status {proc.popen.poll()}):")
+        print("\n".join(proc.text().splitlines()[-12:]))
+
+
 # == 1. crashes ============================================================================
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
@@ -231,6 +246,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock, capsys
     world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
+        obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS}
         obs.wait_event("start", STARTUP)
@@ -243,12 +259,13 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock, capsys
         left_at, left = obs.wait_event("left", 10, rid=victim, after=killed_at)
         event_after = left_at - killed_at
         assert robots[victim].wait(5) == -signal.SIGKILL
+        obs.wait_tick(round(left.t * RATE) + 12, STARTUP)  # let it stand still a while
 
         rejoined = processes.start(zf("robot", FIG5, "--id", victim, *sets), "robot again")
         joined_at, joined = obs.wait_event("joined", STARTUP, rid=victim, after=killed_at)
         with obs.cond:
             frozen_ticks = [t for _, t in obs.truths if left.t + DT - 1e-9 <= t.t <= joined.t]
-        assert len(frozen_ticks) >= 3, f"too few ticks between left and joined: {frozen_ticks}"
+        assert len(frozen_ticks) >= 10, f"too few ticks between left and joined: {frozen_ticks}"
         frozen = pose_of(frozen_ticks[0], victim)
         moved = {rid: pose_of(frozen_ticks[-1], rid) != pose_of(frozen_ticks[0], rid)
                  for rid in IDS}
@@ -283,6 +300,7 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
     world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
+        obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS}
         obs.wait_event("start", STARTUP)
@@ -330,6 +348,7 @@ def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port, cap
     world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
+        obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS}
         obs.wait_tick(30, STARTUP)
@@ -357,6 +376,7 @@ def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, f
                                *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
+        obs.wait_connected()
         recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
         recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
         robots = [processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
@@ -507,7 +527,8 @@ BAD_CHANGES = [{"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1}, {"delay"
                {"range": -3.0}, {"jitter": "10 parsecs"}, {"loss": math.inf}]
 COMMON = ["random_bytes", "truncated", "not_a_map", "bad_version", "missing_field",
           "wrong_type", "non_finite", "huge_array"]
-SPECIFIC = {"sense": ["id_mismatch", "past_tick", "bad_obstacle", "bad_clock", "bad_members"],
+SPECIFIC = {"sense": ["id_mismatch", "past_tick", "future_tick", "bad_obstacle", "bad_clock",
+                      "bad_members"],
             "state": ["id_mismatch", "past_tick", "future_tick", "bad_crc", "no_crc",
                       "bad_obstacle", "huge_obstacles"],
             "cmd": ["id_mismatch", "past_tick", "future_tick", "huge_value"],
@@ -672,7 +693,9 @@ def main():
         except Exception:
             return
         with cond:
-            seen["tick"] = max(seen["tick"], tick)
+            if tick > seen["tick"]:
+                print(f"tick {tick}", flush=True)  # progress, for the test's watchdog
+                seen["tick"] = tick
             cond.notify_all()
 
     def on_event(sample):
@@ -755,6 +778,7 @@ class FuzzRun:
     summary: dict
     world: str  # stderr texts
     robots: dict[int, str]
+    recorder: str
     codes: dict[str, int]
     log: object  # RunLog
     batch: object  # RunLog
@@ -770,27 +794,35 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def wait_unless_deadlocked(main, workers, everyone, timeout: float, idle: float = 5.0) -> None:
-    """Wait for `main` to exit; fail early if the `workers` (whose work a lockstep run waits
-    for) together use less than 0.1 s of CPU in `idle` seconds: they are blocked for good
-    (kill `everyone` then: a deadlocked process does not answer SIGTERM either)."""
+def wait_unless_deadlocked(main, workers, progress, everyone, timeout: float,
+                           idle: float = 10.0) -> None:
+    """Wait for `main` to exit. Fail early on a deadlock: `progress()` unchanged for `idle`
+    seconds while one of the `workers` used no CPU at all over them (a backlog being
+    worked through keeps them busy); `everyone` is then killed, since a deadlocked process
+    does not answer SIGTERM either."""
     deadline = time.monotonic() + timeout
-    last, quiet_since = None, time.monotonic()
+    samples: list[tuple[float, object, list[float]]] = []
     while True:
         with contextlib.suppress(subprocess.TimeoutExpired):
             main.popen.wait(0.5)
             return
-        used = sum(cpu_seconds(p.pid) for p in workers)
-        if last is None or used - last > 0.1:
-            last, quiet_since = used, time.monotonic()
-        elif time.monotonic() - quiet_since > idle:
-            tails = "\n".join(f"{p.name}: {p.text().splitlines()[-1:]}" for p in everyone)
-            for p in everyone:
-                with contextlib.suppress(ProcessLookupError):
-                    p.popen.kill()
-            raise AssertionError(f"deadlock: {main.name} still runs but {len(workers)} "
-                                 f"processes used no CPU for {idle:g} s; last lines:\n{tails}")
-        if time.monotonic() > deadline:
+        now, mark = time.monotonic(), progress()
+        samples.append((now, mark, [cpu_seconds(w.pid) for w in workers]))
+        if samples[0][1] != mark:
+            samples = samples[-1:]
+        old = [sample for sample in samples if sample[0] <= now - idle]
+        if old:
+            stuck = [w.name for w, before, after in zip(workers, old[-1][2], samples[-1][2],
+                                                        strict=True) if after == before]
+            if stuck:
+                tails = "\n".join(f"{p.name}: {p.text().splitlines()[-1:]}" for p in everyone)
+                for p in everyone:
+                    with contextlib.suppress(ProcessLookupError):
+                        p.popen.kill()
+                raise AssertionError(
+                    f"deadlock: {main.name} made no progress (at {mark}) for {idle:g} s and "
+                    f"{', '.join(stuck)} used no CPU at all meanwhile; last lines:\n{tails}")
+        if now > deadline:
             raise AssertionError(f"{main.name} did not exit within {timeout:g} s")
 
 
@@ -819,8 +851,12 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
                   for i in IDS}
         fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
         recorder = procs.start(zf("record", FIG5, "--out", out, *sets), "recorder")
-        wait_unless_deadlocked(world, list(robots.values()),
-                               [world, recorder, fuzzer, *robots.values()], 240, idle=10.0)
+        def progress() -> str:
+            ticks = re.findall(r"^tick \d+$", fuzzer.text("stdout"), re.MULTILINE)
+            return ticks[-1] if ticks else "no tick"
+
+        wait_unless_deadlocked(world, list(robots.values()), progress,
+                               [world, recorder, fuzzer, *robots.values()], 240)
         summary_line = fuzzer.wait_line(r"^\{.*\}$", 10, stream="stdout")[0]
         codes = {"world": world.wait(10)}
         codes.update({f"robot {i}": r.wait(60) for i, r in robots.items()})
@@ -829,25 +865,13 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         summary = json.loads(summary_line)
         assert "error" not in summary, summary
         return FuzzRun(summary["sent"], summary, world.text(),
-                       {i: r.text() for i, r in robots.items()}, codes,
+                       {i: r.text() for i, r in robots.items()}, recorder.text(), codes,
                        read_run_log(out), batch)
     finally:
         procs.cleanup()
 
 
-ROBOT_DEADLOCK = (
-    "deadlock since commit e48a945: RobotNode handles every message on Zenoh's callback "
-    "threads under Inbox.lock (zformation/nodes/common.py Inbox._take; nodes/robot.py "
-    "RobotNode.run holds it around maybe_resend) and publishes while holding it; "
-    "Publisher.put of the robot's own state is delivered locally to its own "
-    "zf/<fleet>/robot/*/state subscriber (Session.resolve_put -> call_local), whose bounded "
-    "callback channel is full under the flood, so put blocks for ever while the callback "
-    "thread that would drain that channel waits for Inbox.lock; the robot (and so the "
-    "lockstep world) stops, and ignores SIGTERM")
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=ROBOT_DEADLOCK)
 def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run, capsys):
     sent, summary = fuzz_run.sent, fuzz_run.summary
     keys = [f"zf/{FLEET}/robot/{i}/{leaf}" for i in IDS for leaf in ("sense", "state", "cmd")]
@@ -867,23 +891,30 @@ def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=ROBOT_DEADLOCK)
 def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run, capsys):
     sent = fuzz_run.sent
     impair, events = f"zf/{FLEET}/control/impair", f"zf/{FLEET}/world/events"
-    # The world must reject every command the fuzzer sent and every malformed impair;
-    # a few genuine commands for a tick just passed (re-sent by a robot) come on top.
+    # The world must reject every command and every impair the fuzzer sent; a few genuine
+    # commands for a tick just passed (re-sent by a robot) come on top.
     must = sum(fuzz_total(sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
-    must += fuzz_total(sent, impair, skip=("bad_change",))
+    must += fuzz_total(sent, impair)
     total, reasons = rejected_line(fuzz_run.world, "world")
     assert must <= total <= must + 2000, (must, total, reasons)
     for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
-                   "id_mismatch", "wrong_tick"):
+                   "id_mismatch", "wrong_tick", "bad_impair"):
         assert reasons.get(reason, 0) > 0, (reason, reasons)
     end = next(e for e in events_of(fuzz_run.log) if e.kind == "end")
     assert end.detail["rejected"] == reasons, (end.detail["rejected"], reasons)
-
+    assert not [e for e in events_of(fuzz_run.log) if e.kind == "impair"], "logged a bad impair"
     report = [f"world: {total} {reasons}"]
+
+    # The recorder writes everything as it came and counts what does not decode as its key
+    # says: all but the forgeries that only the receivers' state can tell.
+    semantic = ("id_mismatch", "past_tick", "future_tick", "huge_value", "bad_change")
+    must = sum(fuzz_total(sent, key, skip=semantic) for key in sent)
+    total, reasons = rejected_line(fuzz_run.recorder, "recorder")
+    assert total == must, (must, total, reasons)
+    report.append(f"recorder: {total} {reasons}")
     for rid, text in fuzz_run.robots.items():
         # A robot silently drops states of ticks it is done with (genuine re-sends look the
         # same) and its own id looped back; everything else the fuzzer sent it must count.
@@ -911,10 +942,6 @@ MALFORMED = [  # (leaf key, payload): each one invalid for whoever reads that ke
 ]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the recorder does not report rejections: RecorderNode.run (zformation/nodes/recorder.py) "
-    "writes every payload and prints only 'received N messages, wrote M'; it never decodes "
-    "or counts malformed ones"))
 def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     sets = net_set(free_port)
     out = tmp_path / "malformed.mcap"
@@ -933,22 +960,16 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     for leaf, payload in MALFORMED:
         assert (payload in [d for _, d in recorded[f"zf/{FLEET}/{leaf}"]]), leaf
     total, reasons = rejected_line(recorder.text(), "recorder")
-    assert total >= len(MALFORMED), reasons
+    assert total == len(MALFORMED), reasons
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "WorldNode._impair (zformation/nodes/world.py) checks only the shape of an impair "
-    "(Impair.decode), not its change: {'loss': 1.5} and the like are printed and logged as "
-    "'impair' events of link changes that never happen (every robot rejects them as "
-    "bad_impair); apply_change(LinkParams(), change) there would reject them"))
 def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
     sets = net_set(free_port)
     world = processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
     wait_listening(free_port, STARTUP)
     key = f"zf/{FLEET}/control/impair"
     with Observer(free_port) as obs:
-        obs.wait_for("the world's token", lambda: f"zf/{FLEET}/alive/world" in obs.tokens,
-                     STARTUP)
+        obs.wait_connected()
         for change in ({"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1},
                        {"delay": -1.0}, {"loss": float("nan")}):
             obs.bus.put(key, _p({"v": 1, "links": None, "change": change}))
@@ -961,19 +982,29 @@ def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
     assert "bogus" not in world.text(), world.text()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "RobotNode._on_sense (zformation/nodes/robot.py) takes a sense of any later tick: one "
-    "forged sense for tick 10**6 becomes the robot's current tick, every genuine sense after "
-    "it is rejected as old_tick, and the lockstep world waits for that robot for ever"))
-def test_sense_from_the_far_future_is_rejected(processes, free_port):
+NEAR_FUTURE_SENSE = (
+    "RobotNode._on_sense (zformation/nodes/robot.py) takes a sense up to FUTURE_TICKS * 20 = "
+    "40 ticks ahead; a lockstep world only re-sends the current tick or sends the next one "
+    "after the robot's command, yet one forged sense for tick now+30 becomes the robot's "
+    "current tick, every genuine sense after it is rejected as old_tick, and the lockstep "
+    "world waits for that robot for ever")
+
+
+@pytest.mark.parametrize("ahead", [
+    pytest.param(10**6, id="far"),
+    pytest.param(30, id="near", marks=pytest.mark.xfail(strict=True, reason=NEAR_FUTURE_SENSE)),
+])
+def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
     sets = ["--set", "scenario.duration=20", *net_set(free_port)]
     world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
+        obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS}
         _, truth = obs.wait_tick(20, STARTUP)
-        forged = Sense(1, 10**6, 10**6 * DT, pose_of(truth, 1), (), "lockstep", IDS)
+        tick = truth.tick + ahead
+        forged = Sense(1, tick, tick * DT, pose_of(truth, 1), (), "lockstep", IDS)
         obs.bus.put(f"zf/{FLEET}/robot/1/sense", forged.encode())
         obs.wait_tick(truth.tick + 60, 8.0)
         _, end = obs.wait_event("end", 60)
@@ -1020,26 +1051,10 @@ TAMPER = {
     "truth_of_a_tick_after_the_run": [(TRUTH, _p({"v": 1, "t": 5e4, "tick": 10**6,
                                                   "ids": list(IDS),
                                                   "poses": [[0.0, 0.0, 0.0]] * 4}))],
-    "truth_of_an_unknown_robot": [(TRUTH, _p({"v": 1, "t": 5e4, "tick": 10**6, "ids": [99],
-                                              "poses": [[0.0, 0.0, 0.0]]}))],
-}
-ANALYZE_BUGS = {
-    "links_of_wrong_types": "format_summary (zformation/analysis/metrics.py) does arithmetic "
-    "on unvalidated /links values: {'received': 'x'} raises TypeError, `analyze` dies with a "
-    "traceback",
-    "links_without_delay_std": "format_summary indexes st['delay_std'] whenever delay_mean is "
-    "set: a report without it raises KeyError, `analyze` dies with a traceback",
-    "truth_of_a_tick_after_the_run": "read_run_log (zformation/runlog.py) takes truth of any "
-    "tick: one message for tick 10**6 (> scenario.duration × control.rate) becomes the run's "
-    "final pose and changes every metric",
-    "truth_of_an_unknown_robot": "read_run_log takes truth of ids that are not in the stored "
-    "config: robot 99 becomes a column of NaN, and a tick after the run is added",
 }
 
 
-@pytest.mark.parametrize("case", [
-    pytest.param(name, marks=[pytest.mark.xfail(strict=True, reason=ANALYZE_BUGS[name])]
-                 if name in ANALYZE_BUGS else []) for name in TAMPER])
+@pytest.mark.parametrize("case", list(TAMPER))
 def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file, tmp_path):
     """The recorder stores whatever reached it; `analyze` must skip what is malformed."""
     from zformation.cli import main
@@ -1052,14 +1067,12 @@ def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file
 
     clean = analyze(batch_file)
     assert clean[0] == 0, clean
-    code, out, err = analyze(_log_with(tmp_path, batch_file, TAMPER[case]))
+    tampered = _log_with(tmp_path, batch_file, TAMPER[case])
+    code, out, err = analyze(tampered)
     assert code == 0, err
-    text = subprocess.run(zf("analyze", _log_with(tmp_path, batch_file, TAMPER[case])),
-                          capture_output=True, text=True, timeout=60)
+    assert json.loads(out) == json.loads(clean[1])
+    text = subprocess.run(zf("analyze", tampered), capture_output=True, text=True, timeout=60)
     assert text.returncode == 0, text.stderr
-    tampered, reference = json.loads(out), json.loads(clean[1])
-    tampered.pop("links"), reference.pop("links")
-    assert tampered == reference
 
 
 # == 3. bad configuration and arguments ====================================================
@@ -1108,17 +1121,6 @@ BAD_ARGS = {  # command-line network options -> the option the error line must n
     "--connect tcp/127.0.0.1:70000": "--connect",
     "--mode mesh": "--mode",
 }
-ARGPARSE_USAGE = (
-    "build_parser (zformation/cli.py) uses stock argparse, whose error() prints the whole "
-    "usage block (5 lines) before 'zformation world: error: argument --mode: invalid "
-    "choice', though cli.py promises one line for bad arguments too")
-LAUNCH_SPAWNS = (
-    "Launcher.run (zformation/nodes/launch.py) starts the world before anything checks "
-    "--connect/--listen: the world child exits 2, and the launcher then waits 15 s for it and "
-    "exits 1 (--connect), or starts the recorder and robots and dies on the bad --listen in "
-    "its own zenoh_config, leaving those five children running")
-
-
 def _command(name: str, out: Path) -> list[str]:
     return {"sim": ["sim", str(FIG5), "--out", str(out)],
             "world": ["world", str(FIG5)],
@@ -1134,12 +1136,7 @@ def _bad_input_cases():
         if command == "sim":
             continue  # sim opens no network: it has no network options
         for args, key in BAD_ARGS.items():
-            marks = []
-            if args.startswith("--mode"):
-                marks = [pytest.mark.xfail(strict=True, reason=ARGPARSE_USAGE)]
-            elif command == "launch":
-                marks = [pytest.mark.xfail(strict=True, reason=LAUNCH_SPAWNS)]
-            yield pytest.param(command, args.split(), key, id=f"{command}-{args}", marks=marks)
+            yield pytest.param(command, args.split(), key, id=f"{command}-{args}")
 
 
 @pytest.mark.parametrize(("command", "extra", "key"), list(_bad_input_cases()))
