@@ -237,7 +237,7 @@ def _show_process_output(request):
 # == 1. crashes ============================================================================
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock, capsys):
+def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     """SIGKILL robot 1: the world logs it gone within 1 s and freezes its pose, the others
     go on; a new `zformation robot --id 1` joins again and moves; the run completes."""
     victim = 1
@@ -283,17 +283,16 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock, capsys
         if rid != victim:
             assert robots[rid].wait(30) == 0, robots[rid].text()
     assert rejoined.wait(30) == 0, rejoined.text()
-    with capsys.disabled():
-        print(f"\n[{clock}] robot {victim} SIGKILLed: world's 'left' line after "
-              f"{line_after * 1e3:.0f} ms, 'left' event after {event_after * 1e3:.0f} ms; "
-              f"frozen for {len(frozen_ticks)} ticks; rejoined {joined_at - killed_at:.1f} s "
-              f"after the kill")
+    print(f"\n[{clock}] robot {victim} SIGKILLed: world's 'left' line after "
+          f"{line_after * 1e3:.0f} ms, 'left' event after {event_after * 1e3:.0f} ms; "
+          f"frozen for {len(frozen_ticks)} ticks; rejoined {joined_at - killed_at:.1f} s "
+          f"after the kill")
     assert line_after <= DETECT and event_after <= DETECT, (line_after, event_after)
 
 
 @pytest.mark.parametrize(("clock", "duration"), [("lockstep", 20), ("realtime", 6)])
 def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
-                                                               duration, capsys):
+                                                               duration):
     """SIGKILL the world: every robot says "world lost" within 1 s and sends no command;
     a new world on the same port runs the scenario with all four robots to the end."""
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
@@ -335,14 +334,13 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
     for robot in robots.values():
         assert robot.wait(30) == 0, robot.text()
         assert "world is up" in robot.text().split("world lost", 1)[1], robot.text()
-    with capsys.disabled():
-        print(f"\n[{clock}] world SIGKILLed: robots said 'world lost' after "
-              + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in noticed.items())
-              + f"; no command for {back_at - all_noticed:.1f} s until the new world")
+    print(f"\n[{clock}] world SIGKILLed: robots said 'world lost' after "
+          + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in noticed.items())
+          + f"; no command for {back_at - all_noticed:.1f} s until the new world")
     assert max(noticed.values()) <= DETECT, noticed
 
 
-def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port, capsys):
+def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
     sets = ["--set", "scenario.duration=30", "--set", "runtime.on_world_lost=exit",
             *net_set(free_port)]
     world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
@@ -360,14 +358,13 @@ def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port, cap
             exited[rid] = time.monotonic() - killed_at
             assert "world lost" in robot.text(), robot.text()
             rejected_line(robot.text(), f"robot {rid}")
-    with capsys.disabled():
-        print("\n[on_world_lost=exit] robots exited (status 0) after "
-              + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in exited.items()))
+    print("\n[on_world_lost=exit] robots exited (status 0) after "
+          + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in exited.items()))
     assert max(exited.values()) <= 2 * DETECT, exited
 
 
 def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, free_port,
-                                                                    tmp_path, capsys):
+                                                                    tmp_path):
     """SIGKILL the recorder mid-run: `analyze` reads the file up to its last flushed chunk
     (at most about a second lost) and says it is truncated."""
     sets = ["--set", "scenario.duration=8", *net_set(free_port)]
@@ -411,10 +408,9 @@ def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, f
                              timeout=60)
     assert as_json.returncode == 0, as_json.stderr
     assert json.loads(as_json.stdout)["truncated"] is True
-    with capsys.disabled():
-        print(f"\nrecorder SIGKILLed at tick {tick_at_kill}: the file holds ticks "
-              f"0..{ticks[-1]}, {lost_sim:.2f} s of simulated time and {lost_wall:.2f} s of "
-              f"wall-clock time lost")
+    print(f"\nrecorder SIGKILLed at tick {tick_at_kill}: the file holds ticks "
+          f"0..{ticks[-1]}, {lost_sim:.2f} s of simulated time and {lost_wall:.2f} s of "
+          f"wall-clock time lost")
     assert lost_wall <= 1.5, (lost_sim, lost_wall)
 
 
@@ -872,7 +868,7 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
 
 
 @pytest.mark.slow
-def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run, capsys):
+def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run):
     sent, summary = fuzz_run.sent, fuzz_run.summary
     keys = [f"zf/{FLEET}/robot/{i}/{leaf}" for i in IDS for leaf in ("sense", "state", "cmd")]
     keys += [f"zf/{FLEET}/world/events", f"zf/{FLEET}/control/impair"]
@@ -884,14 +880,13 @@ def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run, capsys):
     assert len(end) == 1 and end[0].detail["completed"] is True, end
     assert not fuzz_run.log.truncated
     assert_same_trajectory(fuzz_run.log, fuzz_run.batch)
-    with capsys.disabled():
-        print(f"\nfuzzer: {sum(fuzz_total(sent, k) for k in sent)} messages to {len(sent)} "
-              f"keys in {summary['seconds']:.1f} s, during ticks {summary['first_tick']}.."
-              f"{summary['last_tick']}")
+    print(f"\nfuzzer: {sum(fuzz_total(sent, k) for k in sent)} messages to {len(sent)} "
+          f"keys in {summary['seconds']:.1f} s, during ticks {summary['first_tick']}.."
+          f"{summary['last_tick']}")
 
 
 @pytest.mark.slow
-def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run, capsys):
+def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     sent = fuzz_run.sent
     impair, events = f"zf/{FLEET}/control/impair", f"zf/{FLEET}/world/events"
     # The world must reject every command and every impair the fuzzer sent; a few genuine
@@ -931,8 +926,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run, capsys):
                        "bad_obstacle", "bad_impair"):
             assert reasons.get(reason, 0) > 0, (rid, reason, reasons)
         report.append(f"robot {rid}: {total} {reasons}")
-    with capsys.disabled():
-        print("\nrejected:\n  " + "\n  ".join(report))
+    print("\nrejected:\n  " + "\n  ".join(report))
 
 
 MALFORMED = [  # (leaf key, payload): each one invalid for whoever reads that key
@@ -982,17 +976,9 @@ def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
     assert "bogus" not in world.text(), world.text()
 
 
-NEAR_FUTURE_SENSE = (
-    "RobotNode._on_sense (zformation/nodes/robot.py) takes a sense up to FUTURE_TICKS * 20 = "
-    "40 ticks ahead; a lockstep world only re-sends the current tick or sends the next one "
-    "after the robot's command, yet one forged sense for tick now+30 becomes the robot's "
-    "current tick, every genuine sense after it is rejected as old_tick, and the lockstep "
-    "world waits for that robot for ever")
-
-
 @pytest.mark.parametrize("ahead", [
     pytest.param(10**6, id="far"),
-    pytest.param(30, id="near", marks=pytest.mark.xfail(strict=True, reason=NEAR_FUTURE_SENSE)),
+    pytest.param(30, id="near"),
 ])
 def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
     sets = ["--set", "scenario.duration=20", *net_set(free_port)]

@@ -156,8 +156,8 @@ class RobotNode:
         if current is not None and sense.tick < current.tick:
             self.rejected.add("old_tick")
             return
-        if current is not None and sense.tick > current.tick + FUTURE_TICKS * 20:
-            self.rejected.add("future_tick")  # a world jumps one tick at a time
+        if current is not None and not self._next_tick_ok(current, sense):
+            self.rejected.add("future_tick")  # a world moves one tick at a time
             return
         self.sense = sense
         self.seq += 1
@@ -184,6 +184,12 @@ class RobotNode:
                 self._on_state(key, payload)
             except MessageError as exc:
                 self.rejected.add(exc.reason)
+
+    def _next_tick_ok(self, current: Sense, sense: Sense) -> bool:
+        """Lockstep: tick k+1 comes only after our command for k; real time: a tick or two."""
+        if sense.clock == "lockstep":
+            return sense.tick == current.tick + 1 and self.cmd_sent_for == current.tick
+        return sense.tick <= current.tick + FUTURE_TICKS
 
     def _on_state(self, key: str, payload: bytes) -> None:
         state = State.decode(payload)
