@@ -2,7 +2,8 @@
 
 One channel per key, the wire bytes as payload, log time = arrival (ns since the epoch).
 A chunk is flushed at least every second, so a killed recorder loses at most about a
-second; SIGINT/SIGTERM or the world's "end" event finalise the file. Received and
+second; SIGINT/SIGTERM, or the world's "end" event once the world and every robot have
+left (their liveliness tokens gone, at most END_GRACE later), finalise the file. Received and
 written counts are printed and stored as metadata ``zformation.recorder``.
 """
 
@@ -35,7 +36,8 @@ FLUSH_EVERY = 1.0  # s
 DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
             "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
             "obstacles": decode_obstacles, "impair": Impair.decode}
-END_GRACE = 0.5  # s to keep recording after the world's "end" event
+END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, while the
+# world and robots still have liveliness tokens (each leaves after its last message)
 
 
 class RecorderNode:
@@ -45,17 +47,23 @@ class RecorderNode:
         self.inbox = Inbox()
         self.received = 0
         self.rejected = Rejections()  # malformed messages: still written, as they came
+        self.others: set[str] = set()  # liveliness keys of the world and robots still up
 
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
             self.bus.subscribe(keys.fleet_prefix(self.fleet), self.inbox.sample)
+            self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
             say("recorder", f"recording zf/{self.fleet}/** to {self.out}")
             flush = Deadline(FLUSH_EVERY)
             end: Deadline | None = None
-            while not self.stop.is_set() and (end is None or not end.passed()):
+            while not self.stop.is_set() and (end is None or (self.others
+                                                                and not end.passed())):
                 item = self.inbox.get(min(0.1, max(flush.left(), 0.0)))
-                if item is not None:
+                if item is not None and item.alive is not None:
+                    if not item.key.endswith("/alive/recorder"):
+                        (self.others.add if item.alive else self.others.discard)(item.key)
+                elif item is not None:
                     self._take(log, item)
                     if end is None and self._is_end(item):
                         end = Deadline(END_GRACE)
@@ -63,7 +71,8 @@ class RecorderNode:
                     log.flush()
                     flush = Deadline(FLUSH_EVERY)
             while (item := self.inbox.get_nowait()) is not None:
-                self._take(log, item)
+                if item.alive is None:
+                    self._take(log, item)
             log.add_metadata("zformation.recorder", {
                 "received": str(self.received), "written": str(log.written),
                 "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})

@@ -53,6 +53,7 @@ class WorldNode:
         self.last_command_at: dict[int, float] = {}  # real time: monotonic arrival times
         self.stopped_by_watchdog: set[int] = set()
         self.tick = 0
+        self.early_events: list[Event] | None = []  # None once the run has started
         self.sent_at: dict[int, float] = {}  # real time: tick -> monotonic time of its senses
         self.latency: list[float] = []  # real time: sense -> command, seconds
         self.expected = 0  # real time: senses sent, each wanting a command within its period
@@ -66,8 +67,13 @@ class WorldNode:
         self.bus.token(keys.alive_key(self.fleet, "world"))
 
     def publish_event(self, kind: str, robot_id: int | None = None, **detail) -> None:
-        self.bus.put(keys.world_key(self.fleet, "events"),
-                     Event(self.world.t, kind, robot_id, detail).encode())
+        """Publish an event; before the run starts (the recorder may not be up yet) they
+        wait, and go out just before the "start" event."""
+        event = Event(self.world.t, kind, robot_id, detail)
+        if self.early_events is not None and kind != "start":
+            self.early_events.append(event)
+            return
+        self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
 
     def handle(self, item: Item) -> None:
         if item.alive is not None:
@@ -191,6 +197,9 @@ class WorldNode:
                      encode_obstacles(self.config.obstacles))
         say("world", f"{self.clock} run of {self.config.scenario.duration:g} s with robots "
                      f"{sorted(self.alive)}")
+        for event in self.early_events:
+            self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
+        self.early_events = None
         self.publish_event("start", None, clock=self.clock, robots=sorted(self.alive))
         finished = self.run_lockstep() if self.clock == "lockstep" else self.run_realtime()
         self.publish_truth()
