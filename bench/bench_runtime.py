@@ -127,10 +127,14 @@ def launch(n: int, clock: str, duration: float) -> dict:
         sampler = threading.Thread(target=_sample, args=(pids, usage, stop), daemon=True)
         sampler.start()
         started = time.monotonic()
+        sent = 0
         for line in proc.stderr:
             m = re.search(r"started (.+): pid (\d+)", line)
             if m:
                 pids[int(m.group(2))] = m.group(1).split()[0]
+            m = re.search(r"\[(?:world|robot \d+) \d+\].*? sent (\d+) messages", line)
+            if m:
+                sent += int(m.group(1))
         proc.wait()
         wall = time.monotonic() - started
         stop.set()
@@ -153,6 +157,7 @@ def launch(n: int, clock: str, duration: float) -> dict:
     row = {"robots": n, "clock": clock, "ticks": len(truth) - 1, "wall_s": wall,
            "ticks_per_second": (len(truth) - 1) / span, "processes": per_role}
     row["end_event_recorded"] = bool(end)
+    row["sent_by_world_and_robots"] = sent
     row["recorder"] = raw.metadata.get("zformation.recorder")
     if clock == "realtime":
         row["latency"] = end.get("latency")

@@ -67,10 +67,10 @@ class WorldNode:
         self.bus.token(keys.alive_key(self.fleet, "world"))
 
     def publish_event(self, kind: str, robot_id: int | None = None, **detail) -> None:
-        """Publish an event; before the run starts (the recorder may not be up yet) they
-        wait, and go out just before the "start" event."""
+        """Publish an event; joins and leaves before the run starts (the recorder may not
+        be up yet) wait, and go out just before the "start" event."""
         event = Event(self.world.t, kind, robot_id, detail)
-        if self.early_events is not None and kind != "start":
+        if self.early_events is not None and kind in ("joined", "left"):
             self.early_events.append(event)
             return
         self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
