@@ -38,6 +38,7 @@ import pytest
 from conftest import Processes, pid_alive
 
 from zformation.config import NetworkConfig
+from zformation.errors import RunLogError
 from zformation.net.messages import Event, MessageError, Sense, Truth
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLogWriter, read_raw, read_run_log
@@ -271,7 +272,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
                  for rid in IDS}
         obs.wait_for(f"robot {victim} moving again", lambda: any(
             pose_of(t, victim) != frozen for at, t in obs.truths if at > joined_at), STARTUP)
-        end_at, end = obs.wait_event("end", 120)
+        _, end = obs.wait_event("end", 120)
 
     for truth in frozen_ticks:
         assert pose_of(truth, victim) == frozen, (
@@ -467,6 +468,7 @@ import msgpack
 import zenoh
 
 from zformation.config import NetworkConfig
+from zformation.errors import RunLogError
 from zformation.net.messages import Event, MessageError
 from zformation.net.zenoh_session import NetOptions, zenoh_config
 
@@ -847,7 +849,8 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
                   for i in IDS}
         fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
         recorder = procs.start(zf("record", FIG5, "--out", out, *sets), "recorder")
-        def progress() -> str:
+
+        def progress() -> str:  # the last truth tick the fuzzer saw
             ticks = re.findall(r"^tick \d+$", fuzzer.text("stdout"), re.MULTILINE)
             return ticks[-1] if ticks else "no tick"
 
@@ -936,10 +939,18 @@ MALFORMED = [  # (leaf key, payload): each one invalid for whoever reads that ke
 ]
 
 
+def recorded_payloads(path: Path, topic: str) -> list[bytes]:
+    """What a run log being written holds on `topic` so far (nothing before its header)."""
+    try:
+        return [data for _, data in read_raw(path).messages.get(topic, [])]
+    except RunLogError:
+        return []
+
+
 def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     sets = net_set(free_port)
     out = tmp_path / "malformed.mcap"
-    processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
+    world = processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
     wait_listening(free_port, STARTUP)
     recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
     recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
@@ -948,8 +959,15 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
                      STARTUP)
         for leaf, payload in MALFORMED:
             obs.bus.put(f"zf/{FLEET}/{leaf}", payload)
-        obs.bus.put(f"zf/{FLEET}/world/events", Event(0.0, "end", None, {}).encode())
-        assert recorder.wait(30) == 0, recorder.text()  # the end event finalises the file
+        marker = _p({"v": 1, "t": 0.0, "kind": "marker"})
+        obs.bus.put(f"zf/{FLEET}/world/events", marker)
+        deadline = time.monotonic() + STARTUP
+        while marker not in recorded_payloads(out, f"zf/{FLEET}/world/events"):
+            assert time.monotonic() < deadline, "the recorder did not write the marker"
+            time.sleep(0.2)  # it flushes at least once a second
+    recorder.stop()  # SIGTERM: finalise the file and report
+    assert recorder.popen.returncode == 0, recorder.text()
+    assert world.popen.poll() is None
     recorded = read_raw(out).messages
     for leaf, payload in MALFORMED:
         assert (payload in [d for _, d in recorded[f"zf/{FLEET}/{leaf}"]]), leaf
@@ -958,12 +976,16 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
 
 
 def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
-    sets = net_set(free_port)
-    world = processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
+    """An impair whose change the robots would reject is not logged as a link change."""
+    sets = ["--set", "scenario.duration=30", *net_set(free_port)]
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
     wait_listening(free_port, STARTUP)
     key = f"zf/{FLEET}/control/impair"
     with Observer(free_port) as obs:
         obs.wait_connected()
+        for i in IDS:
+            processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+        obs.wait_event("start", STARTUP)
         for change in ({"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1},
                        {"delay": -1.0}, {"loss": float("nan")}):
             obs.bus.put(key, _p({"v": 1, "links": None, "change": change}))
