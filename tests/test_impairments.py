@@ -19,26 +19,22 @@ import queue
 import random
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fleet import FIG5, FLEET, IDS, endpoint, events_of, net_set, zf
 
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
 from zformation.analysis.sweep import COLUMNS
 from zformation.config import NetworkConfig, load_config
 from zformation.control.geometry import obstacle_from_dict
-from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, State, unpack
+from zformation.net.messages import Command, Impair, LinkReport, MessageError, State, unpack
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLog, read_run_log
 from zformation.sim.batch import run_batch
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-FIG5 = CONFIGS / "paper_fig5.toml"
-FLEET = "paper"  # scenario.name of paper_fig5.toml
-IDS = (0, 1, 2, 3)
 Z = 5.0  # standard errors allowed in the statistical checks
 STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
 TRAJECTORY_TOL = 1e-6  # m: lockstep == batch
@@ -52,18 +48,6 @@ COUNTERS = ("received", "dropped", "duplicated", "reordered", "corrupted", "reje
 
 
 # -- helpers ----------------------------------------------------------------------------------
-def zf(*args: str | Path) -> list[str]:
-    return [sys.executable, "-m", "zformation", *map(str, args)]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def net_set(port: int) -> list[str]:
-    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
-
-
 def sets_of(overrides: list[str]) -> list[str]:
     return [arg for item in overrides for arg in ("--set", item)]
 
@@ -129,14 +113,6 @@ def commands(log: RunLog) -> dict[tuple[int, int], tuple[float, float]]:
         for _, data in items:
             cmd = Command.decode(data)
             out[cmd.id, cmd.tick] = cmd.cmd
-    return out
-
-
-def events_of(log: RunLog) -> list[Event]:
-    out = []
-    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
-        with contextlib.suppress(MessageError):
-            out.append(Event.decode(data))
     return out
 
 

@@ -36,6 +36,7 @@ import msgpack
 import numpy as np
 import pytest
 from conftest import Processes, pid_alive
+from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
 
 from zformation.config import NetworkConfig
 from zformation.errors import RunLogError
@@ -43,10 +44,6 @@ from zformation.net.messages import Event, MessageError, Sense, Truth
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLogWriter, read_raw, read_run_log
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-FIG5 = CONFIGS / "paper_fig5.toml"
-FLEET = "paper"  # scenario.name of paper_fig5.toml
-IDS = (0, 1, 2, 3)
 RATE = 20.0  # control.rate of paper_fig5.toml
 DT = 1.0 / RATE
 STARTUP = 60.0  # s for processes to start and find each other on a loaded machine
@@ -54,18 +51,6 @@ DETECT = 1.0  # s: the issue's bound for noticing a crashed process
 TRAJECTORY_TOL = 1e-6  # m
 FUZZ_PER_KEY = 10_000
 REJECTED = re.compile(r"rejected (\d+) messages (\{.*\})")
-
-
-def zf(*args: str | Path) -> list[str]:
-    return [sys.executable, "-m", "zformation", *map(str, args)]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def net_set(port: int) -> list[str]:
-    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
 
 
 def pick_port() -> int:
@@ -82,18 +67,6 @@ def pick_port() -> int:
     raise RuntimeError("no free loopback port found")
 
 
-def wait_listening(port: int, timeout: float) -> None:
-    """Poll until something accepts TCP connections on 127.0.0.1:port."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), 0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
-
-
 def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
     """(N, {reason: count}) of a process's "rejected N messages {...}" line."""
     matches = REJECTED.findall(text)
@@ -107,22 +80,6 @@ def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
 def _p(obj) -> bytes:
     """msgpack, as the wire has it."""
     return msgpack.packb(obj, use_bin_type=True)
-
-
-def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap"):
-    out = directory / name
-    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
-                          timeout=120, cwd=directory)
-    assert done.returncode == 0, done.stderr
-    return read_run_log(out)
-
-
-def events_of(log) -> list[Event]:
-    out = []
-    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
-        with contextlib.suppress(MessageError):
-            out.append(Event.decode(data))
-    return out
 
 
 def assert_same_trajectory(run, batch) -> None:

@@ -13,52 +13,23 @@ import json
 import os
 import queue
 import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import NetworkConfig
-from zformation.net.messages import Event, MessageError, Truth
+from zformation.net.messages import MessageError, Truth
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import read_run_log
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-FIG5 = CONFIGS / "paper_fig5.toml"
-FLEET = "paper"  # scenario.name of paper_fig5.toml
-IDS = (0, 1, 2, 3)
 RATE = 20.0  # control.rate of paper_fig5.toml
 STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
 TRAJECTORY_TOL = 1e-6  # m: lockstep == batch
-
-
-def zf(*args: str | Path) -> list[str]:
-    return [sys.executable, "-m", "zformation", *map(str, args)]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
-
-
-def net_set(port: int) -> list[str]:
-    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
-
-
-def wait_listening(port: int, timeout: float) -> None:
-    """Poll until something accepts TCP connections on 127.0.0.1:port."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), 0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
-    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
 
 
 def cmdline(pid: int) -> list[str]:
@@ -80,24 +51,6 @@ def zformation_role(argv: list[str]) -> tuple[str, ...]:
     if command == "robot":
         return command, argv[argv.index("--id", idx) + 1]
     return (command,)
-
-
-def batch_log(tmp_path: Path, sets: list[str], name: str = "batch.mcap"):
-    out = tmp_path / name
-    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
-                          timeout=120, cwd=tmp_path)
-    assert done.returncode == 0, done.stderr
-    return read_run_log(out)
-
-
-def events_of(log) -> list[Event]:
-    out = []
-    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
-        try:
-            out.append(Event.decode(data))
-        except MessageError:
-            continue
-    return out
 
 
 def assert_same_trajectory(run, batch) -> None:

@@ -1,0 +1,62 @@
+"""Helpers the multi-process tests share: the paper scenario, commands, ports, logs."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from zformation.net.messages import Event, MessageError
+from zformation.runlog import RunLog, read_run_log
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+FIG5 = CONFIGS / "paper_fig5.toml"
+FLEET = "paper"  # scenario.name of paper_fig5.toml
+IDS = (0, 1, 2, 3)
+
+
+def zf(*args: str | Path) -> list[str]:
+    """argv of `python -m zformation ARGS` with this interpreter."""
+    return [sys.executable, "-m", "zformation", *map(str, args)]
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def net_set(port: int) -> list[str]:
+    """--set making every process use the world endpoint on `port`."""
+    return ["--set", f'network.world_listen=["{endpoint(port)}"]']
+
+
+def wait_listening(port: int, timeout: float) -> None:
+    """Poll until something accepts TCP connections on 127.0.0.1:port."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), 0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise AssertionError(f"nothing listens on 127.0.0.1:{port} after {timeout:g} s")
+
+
+def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap") -> RunLog:
+    """The batch run (`zformation sim`) of paper_fig5 with `sets`, read back."""
+    out = directory / name
+    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
+                          timeout=120, cwd=directory)
+    assert done.returncode == 0, done.stderr
+    return read_run_log(out)
+
+
+def events_of(log: RunLog) -> list[Event]:
+    """The decodable world events of a run log."""
+    out = []
+    for _, data in log.raw.messages.get(f"zf/{FLEET}/world/events", []):
+        with contextlib.suppress(MessageError):
+            out.append(Event.decode(data))
+    return out
