@@ -110,6 +110,7 @@ class RuntimeConfig:
     world_timeout: float = 1.0
     on_world_lost: str = "wait"
     join_timeout: float = 30.0
+    sense_phase: str = "staggered"
 
 
 @dataclass(frozen=True)
@@ -466,7 +467,8 @@ def _runtime(raw: dict) -> RuntimeConfig:
         neighbour_timeout=t.number("neighbour_timeout", 1.0, low=0.0, low_open=True),
         world_timeout=t.number("world_timeout", 1.0, low=0.0, low_open=True),
         on_world_lost=t.string("on_world_lost", "wait", ("wait", "exit")),
-        join_timeout=t.number("join_timeout", 30.0, low=0.0, low_open=True))
+        join_timeout=t.number("join_timeout", 30.0, low=0.0, low_open=True),
+        sense_phase=t.string("sense_phase", "staggered", ("staggered", "together")))
     t.done()
     return out
 

@@ -9,6 +9,7 @@ in real time.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -19,6 +20,45 @@ from zformation.net.messages import MessageError, State
 
 LINK_STREAM = 0x11AC  # SeedSequence key that separates link randomness from the world's
 DUE_SLACK = 1e-9  # s: a delivery due at t_k up to rounding is delivered at t_k
+
+
+AGE_WINDOW = 256  # age_p95 is over the last this many states used from a link
+
+
+def report_due(tick: int, robot_id: int, every: int) -> bool:
+    """Whether robot `robot_id` sends its /links report after `tick`: once every `every`
+    ticks, at a phase set by its id so that a fleet does not report all at once."""
+    return (tick + 1 + robot_id) % every == 0
+
+
+class Tally:
+    """Running count, mean, population standard deviation and max (Welford), and the last
+    AGE_WINDOW values for a percentile: O(1) per value, so a report costs the same at
+    any point of a run."""
+
+    def __init__(self) -> None:
+        self.count, self.mean, self._m2, self.max = 0, 0.0, 0.0, -math.inf
+        self.recent: deque[float] = deque(maxlen=AGE_WINDOW)
+
+    def add(self, x: float) -> None:
+        self.count += 1
+        delta = x - self.mean
+        self.mean += delta / self.count
+        self._m2 += delta * (x - self.mean)
+        self.max = max(self.max, x)
+        self.recent.append(x)
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self._m2 / self.count) if self.count else 0.0
+
+    def p95(self) -> float:
+        """95th percentile of the recent values, linearly interpolated as numpy's default."""
+        values = sorted(self.recent)
+        pos = 0.95 * (len(values) - 1)
+        lo = int(pos)
+        hi = min(lo + 1, len(values) - 1)
+        return values[lo] + (values[hi] - values[lo]) * (pos - lo)
 
 
 def link_rng(seed: int, src: int, dst: int) -> np.random.Generator:
@@ -39,8 +79,8 @@ class Receiver:
         self.queue: LinkQueue[tuple[int, bytes, bytes, State]] = LinkQueue()
         self.latest: dict[int, State] = {}
         self.rejected: dict[int, int] = {j: 0 for j in self.links}
-        self.ages: dict[int, list[float]] = {j: [] for j in self.links}
-        self.delays: dict[int, list[float]] = {j: [] for j in self.links}
+        self.ages: dict[int, Tally] = {j: Tally() for j in self.links}
+        self.delays: dict[int, Tally] = {j: Tally() for j in self.links}
         self._pushed = 0
 
     def offer(self, state: State, payload: bytes, now: float, own_xy: np.ndarray) -> None:
@@ -50,7 +90,7 @@ class Receiver:
             return
         distance = math.dist(state.pose[:2], own_xy)
         for deliver_at, data in link.offer(payload, now, distance):
-            self.delays[state.id].append(deliver_at - now)
+            self.delays[state.id].add(deliver_at - now)
             self.queue.push(deliver_at, self._pushed, (state.id, data, payload, state))
             self._pushed += 1
 
@@ -90,7 +130,7 @@ class Receiver:
             age = ages[rid] if ages is not None and rid in ages else now - state.t
             if age > timeout + DUE_SLACK:
                 continue
-            self.ages[rid].append(age)
+            self.ages[rid].add(age)
             out.append(NeighbourView(rid, state.pose, state.obstacles, state.velocity, age))
         return out
 
@@ -102,7 +142,8 @@ class Receiver:
         self.perfect = all(link.params.is_perfect for link in self.links.values())
 
     def diagnostics(self) -> dict[str, dict]:
-        """The /links message body: cumulative counters and ages of the states used."""
+        """The /links message body: cumulative counters, delays applied by the link model,
+        and the ages of the states used (age_p95 over the last AGE_WINDOW of them)."""
         out = {}
         for j, link in self.links.items():
             ages, delays = self.ages[j], self.delays[j]
@@ -111,11 +152,10 @@ class Receiver:
                 "received": c["received"], "dropped": c["dropped"],
                 "duplicated": c["duplicated"], "reordered": c["reordered"],
                 "corrupted": c["corrupted"], "rejected": self.rejected[j],
-                "used": len(ages),
-                "delay_mean": float(np.mean(delays)) if delays else None,
-                "delay_std": float(np.std(delays)) if delays else None,
-                "age_mean": float(np.mean(ages)) if ages else None,
-                "age_p95": float(np.percentile(ages, 95)) if ages else None,
-                "age_max": float(np.max(ages)) if ages else None}
+                "used": ages.count,
+                "delay_mean": delays.mean if delays.count else None,
+                "delay_std": delays.std if delays.count else None,
+                "age_mean": ages.mean if ages.count else None,
+                "age_p95": ages.p95() if ages.count else None,
+                "age_max": ages.max if ages.count else None}
         return out
-

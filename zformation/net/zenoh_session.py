@@ -51,6 +51,8 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
         config.insert_json5("scouting/multicast/enabled", "false")
     file_mode = json.loads(config.get_json("mode")) if path else None
     mode = "router" if role == "router" else (options.mode or file_mode or network.mode)
+    if role == "world" and mode == "client" and not (options.connect or network.connect):
+        mode = "router"  # the hub the clients connect to routes for them
     config.insert_json5("mode", json.dumps(mode))
     listen = options.listen or network.listen
     connect = options.connect or network.connect
@@ -72,6 +74,22 @@ Sink = Callable[[str, bytes], None]
 LivenessSink = Callable[[str, bool], None]
 
 
+class Ring:
+    """A subscriber whose samples wait in a ring buffer until drained."""
+
+    def __init__(self, subscriber: zenoh.Subscriber):
+        self.subscriber = subscriber
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        """(key, payload) of every sample that has come since the last drain, oldest first."""
+        out = []
+        sample = self.subscriber.try_recv()
+        while sample is not None:
+            out.append((str(sample.key_expr), sample.payload.to_bytes()))
+            sample = self.subscriber.try_recv()
+        return out
+
+
 class Bus:
     """One Zenoh session of a node; a context manager that undeclares everything on exit."""
 
@@ -85,8 +103,10 @@ class Bus:
         self.sent = 0  # messages published through this bus
 
 
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish on `key`; publishers are declared once per key."""
+    def publisher(self, key: str) -> zenoh.Publisher:
+        """The publisher of `key`, declared on first use. Nodes declare theirs at start:
+        a declaration goes to every peer, and a fleet declaring at once on its first tick
+        stalls that tick."""
         pub = self._publishers.get(key)
         if pub is None:
             # express: sent at once, not batched (control messages are small and urgent)
@@ -96,15 +116,35 @@ class Bus:
                                                   reliability=zenoh.Reliability.RELIABLE,
                                                   express=True)
             self._publishers[key] = pub
-        pub.put(payload)
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish on `key`."""
+        self.publisher(key).put(payload)
         self.sent += 1
 
-    def subscribe(self, key_expr: str, sink: Sink) -> None:
-        """Call sink(key, payload) for every sample on `key_expr` (on a Zenoh thread)."""
+    def subscribe(self, key_expr: str, sink: Sink) -> object:
+        """Call sink(key, payload) for every sample on `key_expr` (on a Zenoh thread).
+        Returns a handle for `undeclare`."""
         def on_sample(sample: zenoh.Sample) -> None:
             sink(str(sample.key_expr), sample.payload.to_bytes())
 
-        self._declared.append(self._session.declare_subscriber(key_expr, on_sample))
+        sub = self._session.declare_subscriber(key_expr, on_sample)
+        self._declared.append(sub)
+        return sub
+
+    def subscribe_ring(self, key_expr: str, capacity: int) -> Ring:
+        """Keep the last `capacity` samples on `key_expr` inside Zenoh, for `Ring.drain`:
+        no thread of this process wakes per sample (the oldest go when it is full)."""
+        sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+        self._declared.append(sub)
+        return Ring(sub)
+
+    def undeclare(self, handle: object) -> None:
+        """Undeclare a subscriber returned by `subscribe` or `subscribe_ring`."""
+        sub = handle.subscriber if isinstance(handle, Ring) else handle
+        self._declared.remove(sub)
+        sub.undeclare()
 
     def token(self, key: str) -> None:
         """Declare a liveliness token: others see `key` alive until this session ends."""

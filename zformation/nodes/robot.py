@@ -10,6 +10,7 @@ time. Real time: it uses what its links have delivered, in wall-clock time.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -28,12 +29,13 @@ from zformation.net.messages import (
     Sense,
     State,
 )
-from zformation.net.receiver import Receiver
+from zformation.net.receiver import Receiver, report_due
 from zformation.net.zenoh_session import Bus
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say
 
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state
 FUTURE_TICKS = 2  # lockstep states more than this many ticks ahead are rejected
+RING_PER_ROBOT = 4  # real time over perfect links: states kept per fleet member between senses
 
 
 class RobotNode:
@@ -46,6 +48,9 @@ class RobotNode:
         self.alive: set[int] = set()
         self.world_alive = False
         self.report_every = max(1, int(round(config.control.rate)))
+        self.stale_senses = 0  # real time: senses passed over for a newer one
+        self.state_feed = None  # states through the inbox, one wake-up each ...
+        self.state_ring = None  # ... or waiting in a ring until a command is due
         self._reset()
 
     def _reset(self) -> None:
@@ -56,20 +61,24 @@ class RobotNode:
         self.early: list[tuple[State, bytes]] = []  # lockstep: came before our own sense
         self.unread: dict[str, bytes] = {}  # real time, perfect links: latest state per key
         self.sense: Sense | None = None  # the tick being worked on
+        self.anchor = math.inf  # real time: earliest (arrival − tick period) of our senses
         self.own_state: bytes | None = None
         self.cmd_sent_for: int | None = None
         self.cmd_payload: bytes | None = None
         self.resend = Deadline(RESEND_AFTER)
         self.seq = 0
         self.done = False
+        self._choose_state_feed()
 
     def start(self) -> None:
         f = self.fleet
         self.bus.subscribe(keys.robot_key(f, self.id, "sense"), self.inbox.sample)
-        self.bus.subscribe(f"zf/{f}/robot/*/state", self.inbox.sample)
+        self.state_feed = self.bus.subscribe(f"zf/{f}/robot/*/state", self.inbox.sample)
         self.bus.subscribe(keys.world_key(f, "events"), self.inbox.sample)
         self.bus.subscribe(keys.control_key(f, "impair"), self.inbox.sample)
         self.bus.watch_liveliness(f"zf/{f}/alive/**", self.inbox.liveliness)
+        for leaf in ("state", "cmd", "links"):
+            self.bus.publisher(keys.robot_key(f, self.id, leaf))
         self.bus.token(keys.alive_key(f, "robot", self.id))
 
     def run(self) -> int:
@@ -77,13 +86,27 @@ class RobotNode:
         say(self.role, "up, waiting for the world")
         while not self.stop.is_set() and not self.done:
             item = self.inbox.get(0.02)
+            batch = []
             while item is not None:  # all that has come, then the timers
-                self.handle(item)
+                batch.append(item)
                 item = self.inbox.get_nowait()
+            for item in self._newest_sense_only(batch):
+                self.handle(item)
             self.maybe_resend()
-        say(self.role, f"exiting; sent {self.bus.sent} messages; rejected "
-                       f"{self.rejected.total} messages {self.rejected.to_dict()}")
+        say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {self.stale_senses} "
+                       f"stale senses; rejected {self.rejected.total} messages "
+                       f"{self.rejected.to_dict()}")
         return 0
+
+    def _newest_sense_only(self, batch: list[Item]) -> list[Item]:
+        """Real time: a robot that fell behind acts on its newest sense only, instead of
+        working through a backlog of periods already gone."""
+        if self.sense is None or self.sense.clock != "realtime":
+            return batch
+        senses = [k for k, item in enumerate(batch) if item.key.endswith("/sense")]
+        self.stale_senses += max(0, len(senses) - 1)
+        stale = set(senses[:-1])
+        return [item for k, item in enumerate(batch) if k not in stale]
 
     # -- input ----------------------------------------------------------------------------
     def handle(self, item: Item) -> None:
@@ -128,6 +151,9 @@ class RobotNode:
     def _on_event(self, event: Event) -> None:
         if event.kind == "end":
             say(self.role, f"world ended the run at t = {event.t:.2f} s")
+            if self.sense is not None and not report_due(self.sense.tick, self.id,
+                                                         self.report_every):
+                self.report_links()  # a final report, with the whole run
             self.done = True
 
     def _on_impair(self, impair: Impair) -> None:
@@ -142,6 +168,7 @@ class RobotNode:
             say(self.role, f"impair rejected: {exc}")
             return
         say(self.role, f"links from {sources or 'all'} changed: {impair.change}")
+        self._choose_state_feed()
 
     def _on_sense(self, sense: Sense) -> None:
         if sense.id != self.id:
@@ -160,6 +187,8 @@ class RobotNode:
             self.rejected.add("future_tick")  # a world moves one tick at a time
             return
         self.sense = sense
+        self.anchor = min(self.anchor, time.monotonic() - sense.tick / self.config.control.rate)
+        self._choose_state_feed()
         self.seq += 1
         velocity = tuple(float(v) for v in self.controller.velocity)
         self.own_state = State(self.id, sense.tick, sense.t, self.seq, sense.pose,
@@ -169,6 +198,25 @@ class RobotNode:
         for tick in [k for k in self.arrived if k < sense.tick]:
             del self.arrived[tick]
         self.try_command()
+
+    def _choose_state_feed(self) -> None:
+        """States come through the inbox, except in real time over perfect links, where
+        they wait in a ring that the command drains (no wake-up per state). The new
+        subscriber is declared before the old one goes, so that no state is missed."""
+        if self.state_feed is None and self.state_ring is None:
+            return  # not started
+        ring = self._coalesce()
+        if ring == (self.state_ring is not None):
+            return
+        expr = f"zf/{self.fleet}/robot/*/state"
+        if ring:
+            self.state_ring = self.bus.subscribe_ring(expr, RING_PER_ROBOT * len(self.config.ids))
+            self.bus.undeclare(self.state_feed)
+            self.state_feed = None
+        else:
+            self.state_feed = self.bus.subscribe(expr, self.inbox.sample)
+            self.bus.undeclare(self.state_ring)
+            self.state_ring = None
 
     def _coalesce(self) -> bool:
         """Real time over perfect links: only each robot's latest state can matter, so
@@ -186,10 +234,15 @@ class RobotNode:
                 self.rejected.add(exc.reason)
 
     def _next_tick_ok(self, current: Sense, sense: Sense) -> bool:
-        """Lockstep: tick k+1 comes only after our command for k; real time: a tick or two."""
+        """Lockstep: tick k+1 comes only after our command for k. Real time: no further
+        ahead than the wall time since the world's start allows, plus a tick or two (a
+        world that fell behind skips ticks to catch up)."""
         if sense.clock == "lockstep":
             return sense.tick == current.tick + 1 and self.cmd_sent_for == current.tick
-        return sense.tick <= current.tick + FUTURE_TICKS
+        # the world sends tick k no earlier than k periods after its start, which is at
+        # most about a period before self.anchor
+        limit = (time.monotonic() - self.anchor) * self.config.control.rate + 1 + FUTURE_TICKS
+        return sense.tick <= limit
 
     def _on_state(self, key: str, payload: bytes) -> None:
         state = State.decode(payload)
@@ -244,6 +297,8 @@ class RobotNode:
             self.receiver.deliver(sense.t)
             views = self.receiver.views(sense.t, members)
         else:
+            if self.state_ring is not None:
+                self.unread.update(self.state_ring.drain())  # the latest per key wins
             self._read_unread()
             self.receiver.deliver(time.monotonic())
             wall = time.time()
@@ -254,9 +309,12 @@ class RobotNode:
                                    (float(cmd[0]), float(cmd[1]))).encode()
         self.bus.put(keys.robot_key(self.fleet, self.id, "cmd"), self.cmd_payload)
         self.cmd_sent_for = sense.tick
-        if (sense.tick + 1) % self.report_every == 0:
-            self.bus.put(keys.robot_key(self.fleet, self.id, "links"),
-                         LinkReport(self.id, sense.t, self.receiver.diagnostics()).encode())
+        if report_due(sense.tick, self.id, self.report_every):
+            self.report_links()
+
+    def report_links(self) -> None:
+        self.bus.put(keys.robot_key(self.fleet, self.id, "links"),
+                     LinkReport(self.id, self.sense.t, self.receiver.diagnostics()).encode())
 
     def maybe_resend(self) -> None:
         """Lockstep: re-send our state while the tick's command still waits on others."""

@@ -2,8 +2,9 @@
 
 Lockstep: tick k is published (truth, then each member's sense), and the world advances
 only when every member still alive has sent its command for k. Real time: physics at the
-world rate on the monotonic clock, sense at the control rate, commands applied when
-they arrive, and a watchdog that stops a robot whose commands stop coming.
+world rate on the monotonic clock, each robot sensed at the control rate at its own phase
+of the period (staggered by default), commands applied when they arrive, and a watchdog
+that stops a robot whose commands stop coming.
 """
 
 from __future__ import annotations
@@ -54,16 +55,21 @@ class WorldNode:
         self.stopped_by_watchdog: set[int] = set()
         self.tick = 0
         self.early_events: list[Event] | None = []  # None once the run has started
-        self.sent_at: dict[int, float] = {}  # real time: tick -> monotonic time of its senses
+        self.sent_at: dict[tuple[int, int], float] = {}  # real time: (id, tick) -> sense sent
         self.latency: list[float] = []  # real time: sense -> command, seconds
         self.expected = 0  # real time: senses sent, each wanting a command within its period
         self.on_time = 0  # real time: commands that came before the next tick's sense
+        self.skipped = 0  # real time: ticks without senses, the world being a period late
 
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
         self.bus.subscribe(f"zf/{self.fleet}/robot/*/cmd", self.inbox.sample)
         self.bus.subscribe(keys.control_key(self.fleet, "impair"), self.inbox.sample)
         self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
+        for rid in self.config.ids:
+            self.bus.publisher(keys.robot_key(self.fleet, rid, "sense"))
+        for leaf in ("truth", "obstacles", "events"):
+            self.bus.publisher(keys.world_key(self.fleet, leaf))
         self.bus.token(keys.alive_key(self.fleet, "world"))
 
     def publish_event(self, kind: str, robot_id: int | None = None, **detail) -> None:
@@ -138,10 +144,10 @@ class WorldNode:
 
     def _apply(self, cmd: Command) -> None:
         now = time.monotonic()
-        sent = self.sent_at.get(cmd.tick)
+        sent = self.sent_at.pop((cmd.id, cmd.tick), None)
         if sent is not None:
             self.latency.append(now - sent)
-            if cmd.tick == self.tick:
+            if now - sent < self.dt:  # before this robot's next sense
                 self.on_time += 1
         self.world.inputs[self.world.index(cmd.id)] = cmd.cmd
         self.last_command_at[cmd.id] = now
@@ -175,9 +181,10 @@ class WorldNode:
         self.bus.put(keys.world_key(self.fleet, "truth"), truth.encode())
 
     def sense_messages(self, members: tuple[int, ...]) -> dict[int, bytes]:
+        """Lockstep: every member's sense of this tick."""
         readings = self.world.sense()
         out = {}
-        for rid in (members or sorted(self.alive)):
+        for rid in members:
             r = readings[self.world.index(rid)]
             out[rid] = Sense(rid, self.tick, self.world.t, tuple(r.pose.tolist()), r.obstacles,
                              self.clock, members).encode()
@@ -220,7 +227,8 @@ class WorldNode:
                             "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
                             "count": len(lat)},
                 "commands_expected": self.expected,
-                "missed_periods": self.expected - self.on_time}
+                "missed_periods": self.expected - self.on_time,
+                "skipped_ticks": self.skipped}
 
     def run_lockstep(self) -> bool:
         for tick in range(self.config.ticks):
@@ -263,32 +271,79 @@ class WorldNode:
             self.drain(Deadline(0.05))
         return bool(self.alive)
 
+    def sense_phases(self) -> dict[int, float]:
+        """Real time: when in each control period [s] each robot is sensed. Staggered, robot
+        k of n at k/n of the period, so that the fleet's work spreads over the period as on
+        robots with their own sensor clocks; "together": all at the start of the tick."""
+        ids = sorted(self.config.ids)
+        if self.config.runtime.sense_phase == "together":
+            return {rid: 0.0 for rid in ids}
+        return {rid: k * self.dt / len(ids) for k, rid in enumerate(ids)}
+
     def run_realtime(self) -> bool:
+        """Physics at the world rate on the monotonic clock; each robot's sense at its
+        phase in every control period, from the latest physics step."""
         steps = self.config.substeps
         dt_physics = self.dt / steps
-        total = self.config.ticks * steps
         start = time.monotonic()
-        watchdog = self.config.runtime.watchdog
-        for step in range(total):
-            if self.stop.is_set():
-                return False
-            if step % steps == 0:
-                self.tick = step // steps
-                self.publish_truth()
-                self.sent_at[self.tick] = time.monotonic()
-                self.sent_at.pop(self.tick - 100, None)
-                for rid, payload in self.sense_messages(()).items():
-                    self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
-                    self.expected += 1
-            self.drain(Deadline(start + (step + 1) * dt_physics - time.monotonic()))
-            now = time.monotonic()
-            for rid in sorted(self.alive - self.stopped_by_watchdog):
-                if now - self.last_command_at.get(rid, now) > watchdog:
-                    self.world.inputs[self.world.index(rid)] = 0.0
-                    self.stopped_by_watchdog.add(rid)
-                    say("world", f"watchdog: no command from robot {rid} for {watchdog:g} s")
-                    self.publish_event("watchdog", rid, silence=watchdog)
-            self.advance(dt_physics, 1)
-            self.world.t = (step + 1) * dt_physics
+        phases = self.sense_phases()
+        order = sorted(phases, key=phases.get)
+        for tick in range(self.config.ticks):
+            self.tick = tick
+            base = start + tick * self.dt
+            self.publish_truth()
+            for rid in order:
+                self.sent_at.pop((rid, tick - 100), None)
+            if time.monotonic() > base + self.dt:
+                self.skip_tick()
+                continue
+            due = list(order)
+            for j in range(steps):
+                step_end = base + (j + 1) * dt_physics
+                readings = None  # the senses of this physics step, computed when first needed
+                while due and base + phases[due[0]] < step_end:
+                    rid = due.pop(0)
+                    self.drain(Deadline(base + phases[rid] - time.monotonic()))
+                    if self.stop.is_set():
+                        return False
+                    if rid not in self.alive:
+                        continue
+                    readings = readings or self.world.sense()
+                    self.send_sense(rid, readings[self.world.index(rid)])
+                self.drain(Deadline(step_end - time.monotonic()))
+                if self.stop.is_set():
+                    return False
+                self.watchdog()
+                self.advance(dt_physics, 1)
+                self.world.t = (tick * steps + j + 1) * dt_physics
         self.tick = self.config.ticks
         return True
+
+    def skip_tick(self) -> None:
+        """Real time, a whole period behind (an overloaded machine): the physics goes on
+        over the tick but no sense goes out, and each robot alive misses the period.
+        The world catches up instead of sending a backlog of senses."""
+        self.skipped += 1
+        self.expected += len(self.alive)
+        self.drain(Deadline(0.0))
+        self.watchdog()
+        self.advance(self.dt, self.config.substeps)
+        self.world.t = (self.tick + 1) * self.dt
+
+    def send_sense(self, rid: int, reading) -> None:
+        payload = Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
+                        reading.obstacles, self.clock, ()).encode()
+        self.sent_at[(rid, self.tick)] = time.monotonic()
+        self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
+        self.expected += 1
+
+    def watchdog(self) -> None:
+        """Real time: stop a robot whose commands stopped coming (and log it once)."""
+        now = time.monotonic()
+        limit = self.config.runtime.watchdog
+        for rid in sorted(self.alive - self.stopped_by_watchdog):
+            if now - self.last_command_at.get(rid, now) > limit:
+                self.world.inputs[self.world.index(rid)] = 0.0
+                self.stopped_by_watchdog.add(rid)
+                say("world", f"watchdog: no command from robot {rid} for {limit:g} s")
+                self.publish_event("watchdog", rid, silence=limit)

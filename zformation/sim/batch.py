@@ -21,7 +21,7 @@ from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
 from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
-from zformation.net.receiver import Receiver
+from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
@@ -113,8 +113,8 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
                 world.inputs = np.array([
                     _robot_step(ctl, receiver, s, states, payloads, t)
                     for ctl, receiver, s in zip(controllers, receivers, senses, strict=True)])
-                if (k + 1) % report_every == 0:
-                    for key, receiver in zip(links_keys, receivers, strict=True):
+                for key, receiver in zip(links_keys, receivers, strict=True):
+                    if report_due(k, receiver.id, report_every):
                         log.write(key, t_ns, LinkReport(receiver.id, t,
                                                         receiver.diagnostics()).encode())
             else:
@@ -124,5 +124,10 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
             path = world.advance(dt, config.substeps)
             for event in monitor.check(path, t + dt):
                 log.write(events_key, seconds_to_ns(event.t), event.encode())
+        for key, receiver in zip(links_keys, receivers, strict=True) if per_robot else ():
+            if not report_due(config.ticks - 1, receiver.id, report_every):  # a final one
+                last = (config.ticks - 1) * dt  # at the last tick, as the robots send it
+                log.write(key, seconds_to_ns(last),
+                          LinkReport(receiver.id, last, receiver.diagnostics()).encode())
         log.write(events_key, t_ns, Event(t, "end", None, {"ticks": config.ticks}).encode())
     return BatchResult(Path(out), config.ticks, monitor.count)
