@@ -118,6 +118,17 @@ def test_lockstep_launch_runs_six_processes_and_equals_batch(processes, free_por
     assert counts["pid"] == str(pids["recorder"])
 
 
+def test_clients_of_the_world_compute_the_batch_run(processes, free_port, tmp_path):
+    """network.mode = "client": the world, having nothing to connect to, routes for the
+    robots and the recorder (one link each instead of a peer mesh)."""
+    sets = ["--set", "scenario.duration=10", "--set", 'network.mode="client"',
+            *net_set(free_port)]
+    out = tmp_path / "run.mcap"
+    launch, _ = start_launch(processes, tmp_path, out, sets)
+    assert launch.wait(120) == 0, launch.text()
+    assert_same_trajectory(read_run_log(out), batch_log(tmp_path, sets))
+
+
 # -- 2. real time ---------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.timeout(240)

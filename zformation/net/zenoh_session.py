@@ -35,6 +35,7 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
 
     Default on one machine: the world listens on network.world_listen, the others connect
     there, and peers also listen on loopback so that robots exchange states directly.
+    In client mode the world, unless told where to connect, is a router for the others.
     Multicast scouting is off unless a given Zenoh config file turns it on.
     """
     for key, values in (("--connect", options.connect), ("--listen", options.listen)):
