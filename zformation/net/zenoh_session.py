@@ -75,8 +75,8 @@ Sink = Callable[[str, bytes], None]
 LivenessSink = Callable[[str, bool], None]
 
 
-class Ring:
-    """A subscriber whose samples wait in a ring buffer until drained."""
+class Pending:
+    """A subscriber whose samples wait inside Zenoh (a ring or a FIFO) until drained."""
 
     def __init__(self, subscriber: zenoh.Subscriber):
         self.subscriber = subscriber
@@ -134,16 +134,24 @@ class Bus:
         self._declared.append(sub)
         return sub
 
-    def subscribe_ring(self, key_expr: str, capacity: int) -> Ring:
-        """Keep the last `capacity` samples on `key_expr` inside Zenoh, for `Ring.drain`:
-        no thread of this process wakes per sample (the oldest go when it is full)."""
-        sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+    def subscribe_ring(self, key_expr: str, capacity: int) -> Pending:
+        """Keep the last `capacity` samples on `key_expr` inside Zenoh, for `drain`: no
+        thread of this process wakes per sample (the oldest go when it is full)."""
+        return self._pending(key_expr, zenoh.handlers.RingChannel(capacity))
+
+    def subscribe_fifo(self, key_expr: str, capacity: int) -> Pending:
+        """Queue samples on `key_expr` inside Zenoh, for `drain`, losing none: when
+        `capacity` are waiting, Zenoh holds the rest back (and its publishers block)."""
+        return self._pending(key_expr, zenoh.handlers.FifoChannel(capacity))
+
+    def _pending(self, key_expr: str, handler) -> Pending:
+        sub = self._session.declare_subscriber(key_expr, handler)
         self._declared.append(sub)
-        return Ring(sub)
+        return Pending(sub)
 
     def undeclare(self, handle: object) -> None:
         """Undeclare a subscriber returned by `subscribe` or `subscribe_ring`."""
-        sub = handle.subscriber if isinstance(handle, Ring) else handle
+        sub = handle.subscriber if isinstance(handle, Pending) else handle
         self._declared.remove(sub)
         sub.undeclare()
 

@@ -26,6 +26,7 @@ from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.nodes.common import Deadline, Inbox, say
 
 STOP_TIMEOUT = 10.0  # s for a process to exit on its own before it is sent SIGTERM
+RECORDER_TIMEOUT = 30.0  # s for the recorder, last, to write what is still queued for it
 
 
 @dataclass
@@ -137,9 +138,9 @@ class Launcher:
         """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last."""
         recorder = [c for c in self.children if c.role == "recorder"]
         others = [c for c in self.children if c.role != "recorder"]
-        for group in (others, recorder):
+        for group, patience in ((others, STOP_TIMEOUT), (recorder, RECORDER_TIMEOUT)):
             if not self.stop.is_set():
-                _wait_all(group, STOP_TIMEOUT)
+                _wait_all(group, patience)
             for c in group:
                 if c.process.poll() is None:
                     _signal(c, signal.SIGTERM)

@@ -1,6 +1,7 @@
 """`zformation record --out RUN.mcap`: every key of the fleet into the MCAP run log.
 
-One channel per key, the wire bytes as payload, log time = arrival (ns since the epoch).
+One channel per key, the wire bytes as payload, log time = when the recorder took the
+message (ns since the epoch; it drains what Zenoh queued for it every 2 ms at most).
 A chunk is flushed at least every second, so a killed recorder loses at most about a
 second; SIGINT/SIGTERM, or the world's "end" event once the world and every robot have
 left (their liveliness tokens gone, at most END_GRACE later), finalise the file. Received and
@@ -33,6 +34,8 @@ from zformation.nodes.common import Deadline, Inbox, Rejections, say
 from zformation.runlog import RunLogWriter
 
 FLUSH_EVERY = 1.0  # s
+FIFO_CAPACITY = 1 << 16  # messages waiting inside Zenoh; beyond, their publishers block
+IDLE_WAIT = 0.002  # s between two drains that found nothing
 DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
             "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
             "obstacles": decode_obstacles, "impair": Impair.decode}
@@ -51,7 +54,7 @@ class RecorderNode:
 
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
-            self.bus.subscribe(keys.fleet_prefix(self.fleet), self.inbox.sample)
+            feed = self.bus.subscribe_fifo(keys.fleet_prefix(self.fleet), FIFO_CAPACITY)
             self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
             say("recorder", f"recording zf/{self.fleet}/** to {self.out}")
@@ -59,20 +62,21 @@ class RecorderNode:
             end: Deadline | None = None
             while not self.stop.is_set() and (end is None or (self.others
                                                                 and not end.passed())):
-                item = self.inbox.get(min(0.1, max(flush.left(), 0.0)))
-                if item is not None and item.alive is not None:
+                batch = feed.drain()
+                for key, payload in batch:
+                    self._take(log, key, payload)
+                    if end is None and self._is_end(key, payload):
+                        end = Deadline(END_GRACE)
+                item = self.inbox.get(0.0 if batch else IDLE_WAIT)
+                while item is not None:  # liveliness: who is still up
                     if not item.key.endswith("/alive/recorder"):
                         (self.others.add if item.alive else self.others.discard)(item.key)
-                elif item is not None:
-                    self._take(log, item)
-                    if end is None and self._is_end(item):
-                        end = Deadline(END_GRACE)
+                    item = self.inbox.get_nowait()
                 if flush.passed():
                     log.flush()
                     flush = Deadline(FLUSH_EVERY)
-            while (item := self.inbox.get_nowait()) is not None:
-                if item.alive is None:
-                    self._take(log, item)
+            for key, payload in feed.drain():  # what came with the last tokens' going
+                self._take(log, key, payload)
             log.add_metadata("zformation.recorder", {
                 "received": str(self.received), "written": str(log.written),
                 "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})
@@ -81,23 +85,23 @@ class RecorderNode:
                         f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
         return 0
 
-    def _take(self, log: RunLogWriter, item) -> None:
+    def _take(self, log: RunLogWriter, key: str, payload: bytes) -> None:
         """Write what came, as it came; count what does not decode as its key says."""
         self.received += 1
-        log.write(item.key, time.time_ns(), item.payload)
-        decode = DECODERS.get(item.key.rsplit("/", 1)[-1])
+        log.write(key, time.time_ns(), payload)
+        decode = DECODERS.get(key.rsplit("/", 1)[-1])
         if decode is None:
             self.rejected.add("unknown_key")
             return
         try:
-            decode(item.payload)
+            decode(payload)
         except MessageError as exc:
             self.rejected.add(exc.reason)
 
-    def _is_end(self, item) -> bool:
-        if item.key != keys.world_key(self.fleet, "events"):
+    def _is_end(self, key: str, payload: bytes) -> bool:
+        if key != keys.world_key(self.fleet, "events"):
             return False
         try:
-            return Event.decode(item.payload).kind == "end"
+            return Event.decode(payload).kind == "end"
         except MessageError:
             return False

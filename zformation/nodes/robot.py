@@ -61,7 +61,8 @@ class RobotNode:
         self.early: list[tuple[State, bytes]] = []  # lockstep: came before our own sense
         self.unread: dict[str, bytes] = {}  # real time, perfect links: latest state per key
         self.sense: Sense | None = None  # the tick being worked on
-        self.anchor = math.inf  # real time: earliest (arrival − tick period) of our senses
+        self.anchor = math.inf  # real time: earliest (handling time − tick period) of senses
+        self.beyond: int | None = None  # real time: the last tick rejected as too far ahead
         self.own_state: bytes | None = None
         self.cmd_sent_for: int | None = None
         self.cmd_payload: bytes | None = None
@@ -240,9 +241,16 @@ class RobotNode:
         if sense.clock == "lockstep":
             return sense.tick == current.tick + 1 and self.cmd_sent_for == current.tick
         # the world sends tick k no earlier than k periods after its start, which is at
-        # most about a period before self.anchor
+        # most about a period before self.anchor, unless we were late for every sense so far
         limit = (time.monotonic() - self.anchor) * self.config.control.rate + 1 + FUTURE_TICKS
-        return sense.tick <= limit
+        if sense.tick <= limit:
+            return True
+        # two senses beyond the limit, one after the other: the world is there, we were late
+        follows = self.beyond is not None and 0 < sense.tick - self.beyond <= FUTURE_TICKS
+        self.beyond = sense.tick
+        if follows:
+            self.anchor = math.inf  # measured again from this sense on
+        return follows
 
     def _on_state(self, key: str, payload: bytes) -> None:
         state = State.decode(payload)
