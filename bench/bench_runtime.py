@@ -195,7 +195,8 @@ def main() -> None:
         print(f"realtime {n:3d} robots: latency p50 {lat['p50'] * 1e3:.2f} ms "
               f"({lat['p50'] / pp['p50']:.0f}x ping-pong), p99 {lat['p99'] * 1e3:.2f} ms, "
               f"max {lat['max'] * 1e3:.1f} ms; missed {row['missed_periods']} of "
-              f"{row['commands_expected']} periods ({row['skipped_ticks']} ticks skipped); robot CPU "
+              f"{row['commands_expected']} periods ({row['skipped_ticks']} ticks skipped); "
+              f"robot CPU "
               f"{row['processes']['robot']['cpu_percent_mean']:.1f} % and "
               f"{row['processes']['robot']['peak_rss_mib_mean']:.0f} MiB each", flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),

@@ -38,6 +38,7 @@ import pytest
 from conftest import Processes, pid_alive
 from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
 
+from zformation.analysis.metrics import rejections
 from zformation.config import NetworkConfig
 from zformation.errors import RunLogError
 from zformation.net.messages import Event, MessageError, Sense, Truth
@@ -886,6 +887,11 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
                        "bad_obstacle", "bad_impair"):
             assert reasons.get(reason, 0) > 0, (rid, reason, reasons)
         report.append(f"robot {rid}: {total} {reasons}")
+    # ... and the log says the same: robots in their last /links report, world, recorder
+    in_log = rejections(fuzz_run.log)
+    for who, text in (("world", fuzz_run.world), ("recorder", fuzz_run.recorder),
+                      *((f"robot {rid}", text) for rid, text in fuzz_run.robots.items())):
+        assert in_log[who] == rejected_line(text, who)[1], (who, in_log.get(who))
     print("\nrejected:\n  " + "\n  ".join(report))
 
 

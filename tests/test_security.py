@@ -513,6 +513,48 @@ def _system_available() -> bool:
 SYSTEM_CONFIG = REPO / "configs" / "paper_fig5.toml"
 
 
+def _answering(requests, stop: threading.Event) -> threading.Thread:
+    """Acknowledge `requests` every 20 ms until `stop`, as the recorder's loop does."""
+    def loop() -> None:
+        while not stop.wait(0.02):
+            requests.acknowledge()
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_leaving_nodes_sync_with_the_recorder_only(fleet: Fleet) -> None:
+    """Any node may ask the recorder's `recorder/sync`; only the recorder may answer it."""
+    from zformation.net.zenoh_session import Bus
+
+    key = f"{ROOT}/recorder/sync"
+    stop = threading.Event()
+    with (
+        Bus(client_config(fleet, "recorder")) as recorder,
+        Bus(client_config(fleet, "robot-2")) as robot2,
+        Bus(client_config(fleet, "world")) as world,
+    ):
+        thread = _answering(recorder.serve(key), stop)
+        try:
+            assert robot2.ask(key, TIMEOUT)
+            assert world.ask(key, TIMEOUT)
+        finally:
+            stop.set()
+            thread.join()
+    stop.clear()
+    with (
+        Bus(client_config(fleet, "robot-1")) as impostor,
+        Bus(client_config(fleet, "world")) as world,
+    ):
+        thread = _answering(impostor.serve(key), stop)  # a robot posing as the recorder
+        try:
+            assert not world.ask(key, 2.0)
+        finally:
+            stop.set()
+            thread.join()
+
+
 @needs_openssl
 @pytest.mark.skipif(
     not (_system_available() and SYSTEM_CONFIG.exists()),

@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--id", type=int, required=True, help="robot id")
+    p.add_argument("--expect-recorder", action="store_true",
+                   help="join (declare the liveliness token) only once a recorder is up")
 
     p = sub.add_parser("record", help="record every key of the fleet to MCAP")
     _config_args(p)
@@ -199,7 +201,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
                           args.config)
     stop = stop_event()
     with open_bus(config, _net_options(args), "robot") as bus:
-        return RobotNode(config, args.id, bus, stop).run()
+        return RobotNode(config, args.id, bus, stop, args.expect_recorder).run()
 
 
 def cmd_record(args: argparse.Namespace) -> int:

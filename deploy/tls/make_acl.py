@@ -16,8 +16,10 @@ subjects), so this script writes one subject and one rule per robot.  Policy
 * ``world`` may put ``robot/*/sense`` and ``world/*`` (truth, obstacles, events);
 * ``robot-k`` may put ``robot/k/state``, ``robot/k/cmd``, ``robot/k/links``;
 * ``operator`` may put ``control/*`` (impair, stop);
-* ``recorder`` only subscribes: no put rule names it;
-* anything else (queries, deletes, other keys, other prefixes) is denied.
+* ``recorder`` puts nothing; it may declare the queryable ``recorder/sync`` and reply
+  there, and everyone may query it (a node about to leave asks the recorder whether it
+  has everything the node sent);
+* anything else (other queries, deletes, other keys, other prefixes) is denied.
 
 The rules bind at the router, on messages from (ingress) and to (egress) its clients, so
 every process of the fleet must be a *client* of this router: peers that meet each
@@ -68,14 +70,21 @@ def access_control(fleet: str, robot_ids: list[int]) -> dict:
             [f"{root}/robot/*/sense", f"{root}/world/*"],
         ),
         _rule("operator-put", ["put"], ["ingress"], [f"{root}/control/*"]),
+        _rule("sync-query", ["query", "reply"], ["ingress", "egress"],
+              [f"{root}/recorder/sync"]),
+        _rule("recorder-sync", ["declare_queryable"], ["ingress", "egress"],
+              [f"{root}/recorder/sync"]),
     ]
     subjects: list[dict] = [
         {"id": "anyone"},
         {"id": "world", "cert_common_names": ["world"]},
         {"id": "operator", "cert_common_names": ["operator"]},
+        {"id": "recorder", "cert_common_names": ["recorder"]},
     ]
     policies = [
-        {"id": "anyone", "rules": ["subscribe", "liveliness", "deliver"], "subjects": ["anyone"]},
+        {"id": "anyone", "rules": ["subscribe", "liveliness", "deliver", "sync-query"],
+         "subjects": ["anyone"]},
+        {"id": "recorder", "rules": ["recorder-sync"], "subjects": ["recorder"]},
         {"id": "world", "rules": ["world-put"], "subjects": ["world"]},
         {"id": "operator", "rules": ["operator-put"], "subjects": ["operator"]},
     ]

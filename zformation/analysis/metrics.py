@@ -6,6 +6,8 @@ the formation holds (template edges, or pairs closer than c at the end).
 
 from __future__ import annotations
 
+import contextlib
+import json
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -13,6 +15,7 @@ import numpy as np
 from zformation.config import Config, parse_config
 from zformation.control.formation import desired_distances, offsets_for
 from zformation.control.geometry import ObstacleSet
+from zformation.net.messages import is_counts
 from zformation.runlog import RunLog
 from zformation.sim.collisions import close_pairs
 
@@ -35,6 +38,7 @@ class Metrics:
     duration: float
     robots: int
     links: dict[str, dict] | None = None  # "j->i": the last /links diagnostics of that link
+    rejected: dict[str, dict[str, int]] | None = None  # process -> reason -> messages
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,7 +123,28 @@ def compute_metrics(log: RunLog) -> Metrics:
         barycenter_error=float(np.linalg.norm(barycentre - config.control.final_goal)),
         duration=float(times[-1]),
         robots=len(ids),
-        links=link_diagnostics(log))
+        links=link_diagnostics(log),
+        rejected=rejections(log))
+
+
+def rejections(log: RunLog) -> dict[str, dict[str, int]] | None:
+    """Messages each process rejected, by reason, where the log says: each robot's last
+    /links report, the world's "end" event, the recorder's metadata. None if none did."""
+    out: dict[str, dict[str, int]] = {}
+    for _, report in log.decoded("/links"):
+        if isinstance(report.get("id"), int) and is_counts(report.get("rejected")):
+            out[f"robot {report['id']}"] = report["rejected"]
+    for _, event in log.decoded("/world/events"):
+        detail = event.get("detail")
+        if (event.get("kind") == "end" and isinstance(detail, dict)
+                and is_counts(detail.get("rejected"))):
+            out["world"] = detail["rejected"]
+    with contextlib.suppress(KeyError, TypeError, ValueError):
+        recorder = json.loads(log.raw.metadata["zformation.recorder"]["rejected"])
+        if is_counts(recorder):
+            out["recorder"] = recorder
+    out = {name: counts for name, counts in sorted(out.items()) if sum(counts.values())}
+    return out or None
 
 
 def link_diagnostics(log: RunLog) -> dict[str, dict] | None:
@@ -213,4 +238,7 @@ def format_summary(m: Metrics) -> str:
                      else f"{1e3 * st['delay_mean']:.0f}±{1e3 * st['delay_std']:.0f}")
             lines.append(f"  {name}: {received}, {dropped:.1f} %, {st.get('duplicated')}, "
                          f"{st.get('reordered')}, {st.get('corrupted')}, {delay}, {ages}")
+    for name, counts in (m.rejected or {}).items():
+        lines.append(f"messages rejected by {name}: {sum(counts.values())} "
+                     + ", ".join(f"{reason} {n}" for reason, n in counts.items()))
     return "\n".join(lines)

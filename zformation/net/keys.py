@@ -23,6 +23,12 @@ def control_key(fleet: str, leaf: str) -> str:
     return f"zf/{fleet}/control/{leaf}"
 
 
+def sync_key(fleet: str) -> str:
+    """zf/<fleet>/recorder/sync: the recorder's queryable, answered once what a node
+    published before its query has reached the recorder."""
+    return f"zf/{fleet}/recorder/sync"
+
+
 def fleet_prefix(fleet: str) -> str:
     return f"zf/{fleet}/**"
 

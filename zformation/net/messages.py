@@ -258,14 +258,17 @@ class Event:
 
 @dataclass(frozen=True)
 class LinkReport:
-    """Robot i → log, about once a second: cumulative diagnostics of its links j → i."""
+    """Robot i → log, about once a second: cumulative diagnostics of its links j → i, and
+    the messages it rejected so far, by reason."""
 
     id: int
     t: float
     links: dict
+    rejected: dict = field(default_factory=dict)
 
     def encode(self) -> bytes:
-        return pack({"v": VERSION, "id": self.id, "t": self.t, "links": self.links})
+        return pack({"v": VERSION, "id": self.id, "t": self.t, "links": self.links,
+                     "rejected": self.rejected})
 
     @classmethod
     def decode(cls, data: bytes) -> LinkReport:
@@ -273,7 +276,17 @@ class LinkReport:
         links = o.get("links")
         if not isinstance(links, dict):
             raise MessageError("bad_field", "links")
-        return cls(_integer(o, "id"), _number(o, "t"), links)
+        rejected = o.get("rejected", {})
+        if not is_counts(rejected):
+            raise MessageError("bad_field", "rejected")
+        return cls(_integer(o, "id"), _number(o, "t"), links, rejected)
+
+
+def is_counts(value: Any) -> bool:
+    """A map of reason (str) → count (int ≥ 0)."""
+    return isinstance(value, dict) and all(
+        isinstance(k, str) and isinstance(n, int) and not isinstance(n, bool) and n >= 0
+        for k, n in value.items())
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,24 @@ class Pending:
         return out
 
 
+class Requests:
+    """A queryable whose queries wait inside Zenoh until the node answers them."""
+
+    def __init__(self, queryable: zenoh.Queryable):
+        self.queryable = queryable
+
+    def acknowledge(self) -> int:
+        """Answer every query waiting with an empty reply; returns how many there were."""
+        n = 0
+        query = self.queryable.try_recv()
+        while query is not None:
+            with query:  # leaving it sends the final reply
+                query.reply(query.key_expr, b"")
+            n += 1
+            query = self.queryable.try_recv()
+        return n
+
+
 class Bus:
     """One Zenoh session of a node; a context manager that undeclares everything on exit."""
 
@@ -148,6 +166,18 @@ class Bus:
         sub = self._session.declare_subscriber(key_expr, handler)
         self._declared.append(sub)
         return Pending(sub)
+
+    def serve(self, key: str, capacity: int = 1024) -> Requests:
+        """Declare a queryable on `key` whose queries the node answers from its own thread."""
+        queryable = self._session.declare_queryable(key, zenoh.handlers.FifoChannel(capacity))
+        self._declared.append(queryable)
+        return Requests(queryable)
+
+    def ask(self, key: str, timeout: float) -> bool:
+        """Query `key`; True once a reply came, False if none within `timeout` s. A query
+        travels each link behind what this session published before it."""
+        replies = self._session.get(key, timeout=timeout)
+        return any(reply.ok is not None for reply in replies)
 
     def undeclare(self, handle: object) -> None:
         """Undeclare a subscriber returned by `subscribe` or `subscribe_ring`."""

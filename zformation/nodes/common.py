@@ -12,6 +12,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from zformation.config import Config
+from zformation.net import keys
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 
 
@@ -85,6 +86,17 @@ def stop_event() -> threading.Event:
 def say(role: str, message: str) -> None:
     """One status line on stderr, prefixed with the process's role and pid."""
     print(f"[{role} {os.getpid()}] {message}", file=sys.stderr, flush=True)
+
+
+SYNC_TIMEOUT = 10.0  # s a leaving node waits for the recorder to confirm it has everything
+
+
+def sync_with_recorder(bus: Bus, fleet: str, role: str) -> None:
+    """Before leaving: wait until the recorder has all this node published (the query
+    travels behind it, and the recorder answers from its own loop), so that closing the
+    session drops nothing still queued for the recorder."""
+    if not bus.ask(keys.sync_key(fleet), SYNC_TIMEOUT):
+        say(role, f"the recorder did not confirm it has our messages within {SYNC_TIMEOUT:g} s")
 
 
 def open_bus(config: Config, options: NetOptions, role: str) -> Bus:

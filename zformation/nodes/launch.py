@@ -92,7 +92,7 @@ class Launcher:
             return 1
         self.spawn("recorder", ["record", "--out", str(self.out)])
         for rid in self.config.ids:
-            self.spawn(f"robot {rid}", ["robot", "--id", str(rid)])
+            self.spawn(f"robot {rid}", ["robot", "--id", str(rid), "--expect-recorder"])
         with Bus(zenoh_config(self.config.network, self.options, "launch")) as bus:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)

@@ -4,7 +4,9 @@ One channel per key, the wire bytes as payload, log time = when the recorder too
 message (ns since the epoch; it drains what Zenoh queued for it every 2 ms at most).
 A chunk is flushed at least every second, so a killed recorder loses at most about a
 second; SIGINT/SIGTERM, or the world's "end" event once the world and every robot have
-left (their liveliness tokens gone, at most END_GRACE later), finalise the file. Received and
+left (their liveliness tokens gone, at most END_GRACE later), finalise the file. A node
+about to leave queries zf/<fleet>/recorder/sync, and the recorder answers once it has
+taken what came before the query. Received and
 written counts are printed and stored as metadata ``zformation.recorder``.
 """
 
@@ -56,6 +58,7 @@ class RecorderNode:
         with RunLogWriter(self.out, self.config.to_json()) as log:
             feed = self.bus.subscribe_fifo(keys.fleet_prefix(self.fleet), FIFO_CAPACITY)
             self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
+            syncs = self.bus.serve(keys.sync_key(self.fleet))
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
             say("recorder", f"recording zf/{self.fleet}/** to {self.out}")
             flush = Deadline(FLUSH_EVERY)
@@ -67,6 +70,7 @@ class RecorderNode:
                     self._take(log, key, payload)
                     if end is None and self._is_end(key, payload):
                         end = Deadline(END_GRACE)
+                syncs.acknowledge()  # what came before a node's query is in
                 item = self.inbox.get(0.0 if batch else IDLE_WAIT)
                 while item is not None:  # liveliness: who is still up
                     if not item.key.endswith("/alive/recorder"):

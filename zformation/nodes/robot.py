@@ -31,7 +31,7 @@ from zformation.net.messages import (
 )
 from zformation.net.receiver import Receiver, report_due
 from zformation.net.zenoh_session import Bus
-from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say
+from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state
 FUTURE_TICKS = 2  # lockstep states more than this many ticks ahead are rejected
@@ -39,16 +39,21 @@ RING_PER_ROBOT = 4  # real time over perfect links: states kept per fleet member
 
 
 class RobotNode:
-    def __init__(self, config: Config, robot_id: int, bus: Bus, stop: threading.Event):
+    def __init__(self, config: Config, robot_id: int, bus: Bus, stop: threading.Event,
+                 expect_recorder: bool = False):
         self.config, self.id, self.bus, self.stop = config, robot_id, bus, stop
+        self.expect_recorder = expect_recorder
+        self.joined = False  # our liveliness token declared
         self.fleet = config.scenario.name
         self.role = f"robot {robot_id}"
         self.inbox = Inbox()
         self.rejected = Rejections()
         self.alive: set[int] = set()
         self.world_alive = False
+        self.recorder_alive = False
         self.report_every = max(1, int(round(config.control.rate)))
         self.stale_senses = 0  # real time: senses passed over for a newer one
+        self.reported_rejections = 0  # rejections as of the last /links report
         self.state_feed = None  # states through the inbox, one wake-up each ...
         self.state_ring = None  # ... or waiting in a ring until a command is due
         self._reset()
@@ -80,7 +85,15 @@ class RobotNode:
         self.bus.watch_liveliness(f"zf/{f}/alive/**", self.inbox.liveliness)
         for leaf in ("state", "cmd", "links"):
             self.bus.publisher(keys.robot_key(f, self.id, leaf))
-        self.bus.token(keys.alive_key(f, "robot", self.id))
+        if not self.expect_recorder:
+            self.join()
+
+    def join(self) -> None:
+        """Declare our token: the world counts us in from then on. Expecting a recorder, we
+        wait for its token, which comes after its subscription: our first messages then
+        reach it (a put before a subscription is known goes nowhere)."""
+        self.bus.token(keys.alive_key(self.fleet, "robot", self.id))
+        self.joined = True
 
     def run(self) -> int:
         self.start()
@@ -94,6 +107,8 @@ class RobotNode:
             for item in self._newest_sense_only(batch):
                 self.handle(item)
             self.maybe_resend()
+        if self.recorder_alive:
+            sync_with_recorder(self.bus, self.fleet, self.role)
         say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {self.stale_senses} "
                        f"stale senses; rejected {self.rejected.total} messages "
                        f"{self.rejected.to_dict()}")
@@ -132,7 +147,11 @@ class RobotNode:
 
     def _liveliness(self, key: str, alive: bool) -> None:
         parts = key.split("/")
-        if parts[3:4] == ["world"]:
+        if parts[3:4] == ["recorder"]:
+            self.recorder_alive = alive
+            if alive and not self.joined:
+                self.join()
+        elif parts[3:4] == ["world"]:
             self.world_alive = alive
             if alive:
                 say(self.role, "world is up")
@@ -152,8 +171,9 @@ class RobotNode:
     def _on_event(self, event: Event) -> None:
         if event.kind == "end":
             say(self.role, f"world ended the run at t = {event.t:.2f} s")
-            if self.sense is not None and not report_due(self.sense.tick, self.id,
-                                                         self.report_every):
+            if self.sense is not None and (
+                    not report_due(self.sense.tick, self.id, self.report_every)
+                    or self.rejected.total != self.reported_rejections):
                 self.report_links()  # a final report, with the whole run
             self.done = True
 
@@ -321,8 +341,10 @@ class RobotNode:
             self.report_links()
 
     def report_links(self) -> None:
+        self.reported_rejections = self.rejected.total
         self.bus.put(keys.robot_key(self.fleet, self.id, "links"),
-                     LinkReport(self.id, self.sense.t, self.receiver.diagnostics()).encode())
+                     LinkReport(self.id, self.sense.t, self.receiver.diagnostics(),
+                                self.rejected.to_dict()).encode())
 
     def maybe_resend(self) -> None:
         """Lockstep: re-send our state while the tick's command still waits on others."""

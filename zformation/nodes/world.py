@@ -28,7 +28,7 @@ from zformation.net.messages import (
     encode_obstacles,
 )
 from zformation.net.zenoh_session import Bus
-from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say
+from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
 
@@ -213,6 +213,8 @@ class WorldNode:
         self.publish_event("end", None, ticks=self.tick, completed=finished,
                            rejected=self.rejected.to_dict(), **self.timing())
         time.sleep(END_GRACE)  # let the "end" event reach everyone before the token goes
+        if self.recorder_alive:
+            sync_with_recorder(self.bus, self.fleet, "world")
         say("world", f"{'finished' if finished else 'stopped'} at t = {self.world.t:.2f} s; "
                      f"sent {self.bus.sent} messages; rejected {self.rejected.total} messages "
                      f"{self.rejected.to_dict()}")
