@@ -128,12 +128,11 @@ def launch(n: int, clock: str, duration: float) -> dict:
         sampler.start()
         started = time.monotonic()
         sent = 0
-        for line in proc.stderr:
-            m = re.search(r"started (.+): pid (\d+)", line)
-            if m:
-                pids[int(m.group(2))] = m.group(1).split()[0]
-            m = re.search(r"\[(?:world|robot \d+) \d+\].*? sent (\d+) messages", line)
-            if m:
+        for line in proc.stderr:  # lines of several processes may run together
+            for m in re.finditer(r"started (\w+)[ \d]*: pid (\d+)", line):
+                pids[int(m.group(2))] = m.group(1)
+            for m in re.finditer(r"\[(?:world|robot \d+) \d+\][^\[]*? sent (\d+) messages",
+                                 line):
                 sent += int(m.group(1))
         proc.wait()
         wall = time.monotonic() - started
