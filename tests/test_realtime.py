@@ -74,7 +74,8 @@ def test_senses_are_staggered_over_the_period_unless_asked_together(processes, f
 def test_a_paused_world_skips_ticks_and_a_paused_robot_skips_stale_senses(processes,
                                                                          free_port, tmp_path):
     seconds = 8.0
-    proc, pids, out = launch(processes, tmp_path, free_port, seconds)
+    proc, pids, out = launch(processes, tmp_path, free_port, seconds,
+                             "--set", "runtime.world_timeout=0.3")
     proc.wait_line(r"\[world \d+\] realtime run of", STARTUP)
     time.sleep(2.0)
     os.kill(pids["world"], signal.SIGSTOP)  # the world falls 0.6 s (12 periods) behind
@@ -100,3 +101,9 @@ def test_a_paused_world_skips_ticks_and_a_paused_robot_skips_stale_senses(proces
     # ... and robot 2 acted on its newest sense only once it ran again
     stale = {int(r): int(s) for r, s, _ in exits}
     assert stale[2] >= 3, stale
+    # every robot said the world went silent, and that it came back
+    for rid in IDS:
+        said = re.findall(rf"\[robot {rid} \d+\] (no sense from the world for 0.3 s|senses "
+                          r"from the world again)", text)
+        assert said[:2] == ["no sense from the world for 0.3 s", "senses from the world again"], (
+            rid, said)

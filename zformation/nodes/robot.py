@@ -66,6 +66,8 @@ class RobotNode:
         self.early: list[tuple[State, bytes]] = []  # lockstep: came before our own sense
         self.unread: dict[str, bytes] = {}  # real time, perfect links: latest state per key
         self.sense: Sense | None = None  # the tick being worked on
+        self.sensed_at = 0.0  # monotonic time it came
+        self.world_silent = False  # real time: no sense for runtime.world_timeout
         self.anchor = math.inf  # real time: earliest (handling time − tick period) of senses
         self.beyond: int | None = None  # real time: the last tick rejected as too far ahead
         self.own_state: bytes | None = None
@@ -107,12 +109,25 @@ class RobotNode:
             for item in self._newest_sense_only(batch):
                 self.handle(item)
             self.maybe_resend()
+            self.watch_world_silence()
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, self.role)
         say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {self.stale_senses} "
                        f"stale senses; rejected {self.rejected.total} messages "
                        f"{self.rejected.to_dict()}")
         return 0
+
+    def watch_world_silence(self) -> None:
+        """Real time: say so when a world still up (its token there) sends no sense for
+        runtime.world_timeout (hung, or paused), and when its senses come again."""
+        sense = self.sense
+        if sense is None or sense.clock != "realtime" or not self.world_alive:
+            return
+        silent = time.monotonic() - self.sensed_at > self.config.runtime.world_timeout
+        if silent != self.world_silent:
+            self.world_silent = silent
+            say(self.role, f"no sense from the world for {self.config.runtime.world_timeout:g} s"
+                           if silent else "senses from the world again")
 
     def _newest_sense_only(self, batch: list[Item]) -> list[Item]:
         """Real time: a robot that fell behind acts on its newest sense only, instead of
@@ -208,6 +223,7 @@ class RobotNode:
             self.rejected.add("future_tick")  # a world moves one tick at a time
             return
         self.sense = sense
+        self.sensed_at = time.monotonic()
         self.anchor = min(self.anchor, time.monotonic() - sense.tick / self.config.control.rate)
         self._choose_state_feed()
         self.seq += 1
