@@ -38,7 +38,7 @@ import pytest
 from conftest import Processes, pid_alive
 from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
 
-from zformation.analysis.metrics import rejections
+from zformation.analysis.metrics import compute_metrics, format_summary, rejections
 from zformation.config import NetworkConfig
 from zformation.errors import RunLogError
 from zformation.net.messages import Event, MessageError, Sense, Truth
@@ -889,9 +889,12 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
         report.append(f"robot {rid}: {total} {reasons}")
     # ... and the log says the same: robots in their last /links report, world, recorder
     in_log = rejections(fuzz_run.log)
+    summary = format_summary(compute_metrics(fuzz_run.log))  # what `analyze` prints
     for who, text in (("world", fuzz_run.world), ("recorder", fuzz_run.recorder),
                       *((f"robot {rid}", text) for rid, text in fuzz_run.robots.items())):
         assert in_log[who] == rejected_line(text, who)[1], (who, in_log.get(who))
+        total = rejected_line(text, who)[0]
+        assert f"messages rejected by {who}: {total} " in summary, summary
     print("\nrejected:\n  " + "\n  ".join(report))
 
 
