@@ -33,7 +33,7 @@ class Inbox:
     the same node — a deadlock seen under a flood of messages."""
 
     def __init__(self) -> None:
-        self._queue: queue.Queue[Item] = queue.Queue()
+        self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()  # C, unbounded, fast
 
     def sample(self, key: str, payload: bytes) -> None:
         self._queue.put(Item(key, payload))

@@ -6,8 +6,8 @@ A chunk is flushed at least every second, so a killed recorder loses at most abo
 second; SIGINT/SIGTERM, or the world's "end" event once the world and every robot have
 left (their liveliness tokens gone, at most END_GRACE later), finalise the file. A node
 about to leave queries zf/<fleet>/recorder/sync, and the recorder answers once it has
-taken what came before the query. Received and
-written counts are printed and stored as metadata ``zformation.recorder``.
+taken what came before the query. Received and written counts are printed and stored as
+metadata ``zformation.recorder``.
 """
 
 from __future__ import annotations

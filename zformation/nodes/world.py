@@ -1,6 +1,6 @@
 """`zformation world`: owns the truth, senses for each robot, applies commands (ZOH).
 
-Lockstep: tick k is published (truth, then each member's sense), and the world advances
+Lockstep: tick k is published (each member's sense, then the truth), and the world advances
 only when every member still alive has sent its command for k. Real time: physics at the
 world rate on the monotonic clock, each robot sensed at the control rate at its own phase
 of the period (staggered by default), commands applied when they arrive, and a watchdog
@@ -58,7 +58,7 @@ class WorldNode:
         self.sent_at: dict[tuple[int, int], float] = {}  # real time: (id, tick) -> sense sent
         self.latency: list[float] = []  # real time: sense -> command, seconds
         self.expected = 0  # real time: senses sent, each wanting a command within its period
-        self.on_time = 0  # real time: commands that came before the next tick's sense
+        self.on_time = 0  # real time: commands that came within a period of their sense
         self.skipped = 0  # real time: ticks without senses, the world being a period late
 
     # -- wiring ---------------------------------------------------------------------------
@@ -235,7 +235,6 @@ class WorldNode:
     def run_lockstep(self) -> bool:
         for tick in range(self.config.ticks):
             self.tick = tick
-            self.publish_truth()
             if not self.alive and not self.wait_for_any_robot():
                 return False
             members = tuple(sorted(self.alive))
@@ -243,6 +242,7 @@ class WorldNode:
             self.commands = {}
             for rid, payload in senses.items():
                 self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
+            self.publish_truth()  # after the senses: only the log and the launcher wait on it
             resend = Deadline(RESEND_AFTER)
             while not self.stop.is_set():
                 waiting = self.waiting_for(members)
