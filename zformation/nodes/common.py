@@ -33,7 +33,9 @@ class Inbox:
     the same node — a deadlock seen under a flood of messages."""
 
     def __init__(self) -> None:
-        self._queue: queue.SimpleQueue[Item] = queue.SimpleQueue()  # C, unbounded, fast
+        # Not queue.SimpleQueue: its get() with a timeout can block for good on CPython
+        # 3.11 (seen: a world stuck 20 minutes in a get of 17 µs, in the C lock wait).
+        self._queue: queue.Queue[Item] = queue.Queue()
 
     def sample(self, key: str, payload: bytes) -> None:
         self._queue.put(Item(key, payload))
