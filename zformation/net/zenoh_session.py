@@ -1,8 +1,10 @@
-"""The only module that imports zenoh: sessions, publishers, subscribers, liveliness.
+"""The only module that imports zenoh: sessions, publishers, subscribers, queries, liveliness.
 
 Callbacks run on Zenoh's threads; nodes hand them a thread-safe sink (a queue's put) and
-do their work on their own thread. Everything declared is undeclared on close (a
-session left with callback subscribers can hang the interpreter at exit).
+do their work on their own thread. Subscribers and queryables can instead keep what
+comes inside Zenoh (a ring or a FIFO) for the node to drain when it wants, with no wake-up
+per sample. Everything declared is undeclared on close (a session left with callback
+subscribers can hang the interpreter at exit).
 """
 
 from __future__ import annotations
@@ -180,7 +182,7 @@ class Bus:
         return any(reply.ok is not None for reply in replies)
 
     def undeclare(self, handle: object) -> None:
-        """Undeclare a subscriber returned by `subscribe` or `subscribe_ring`."""
+        """Undeclare a subscriber returned by `subscribe`, `subscribe_ring` or `subscribe_fifo`."""
         sub = handle.subscriber if isinstance(handle, Pending) else handle
         self._declared.remove(sub)
         sub.undeclare()

@@ -183,12 +183,12 @@ class WorldNode:
     def sense_messages(self, members: tuple[int, ...]) -> dict[int, bytes]:
         """Lockstep: every member's sense of this tick."""
         readings = self.world.sense()
-        out = {}
-        for rid in members:
-            r = readings[self.world.index(rid)]
-            out[rid] = Sense(rid, self.tick, self.world.t, tuple(r.pose.tolist()), r.obstacles,
-                             self.clock, members).encode()
-        return out
+        return {rid: self.sense_payload(rid, readings[self.world.index(rid)], members)
+                for rid in members}
+
+    def sense_payload(self, rid: int, reading, members: tuple[int, ...]) -> bytes:
+        return Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
+                     reading.obstacles, self.clock, members).encode()
 
     def advance(self, duration: float, steps: int) -> None:
         path = self.world.advance(duration, steps)
@@ -333,8 +333,7 @@ class WorldNode:
         self.world.t = (self.tick + 1) * self.dt
 
     def send_sense(self, rid: int, reading) -> None:
-        payload = Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
-                        reading.obstacles, self.clock, ()).encode()
+        payload = self.sense_payload(rid, reading, ())
         self.sent_at[(rid, self.tick)] = time.monotonic()
         self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
         self.expected += 1
