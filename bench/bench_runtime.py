@@ -1,10 +1,16 @@
 """Benchmark of the distributed runtime, beside a bare Zenoh ping-pong measured in the same run.
 
 * lockstep ticks per second with 4 and 16 robot processes;
-* real time at 20 Hz with 4, 16 and 64 robot processes: sense → command latency (p50, p99,
-  max, measured by the world), missed control periods, CPU and peak memory per process.
+* real time at 20 Hz with 4, 16 and 32 robot processes on a compact grid (2 m apart: each
+  robot within c = 5 m of up to about 20 others) and 64 on a sparse one (a 4 m grid
+  template): sense → command latency (p50, p99, max, measured by the world), missed control
+  periods, CPU per robot per control tick (all threads, from /proc) and peak memory.
 Every run is `zformation launch` on a grid fleet (consensus law) with a free port.
+`--baseline PYTHON` runs the same rows, in the same run, with another interpreter whose
+`zformation` is an older checkout (e.g. a git worktree of the previous commit with its own
+venv), so that old and new code meet the same machine state.
 Usage: python bench/bench_runtime.py [--out bench/results/runtime.json] [--quick]
+       [--baseline /path/to/old/.venv/bin/python] [--seconds 60]
 """
 
 from __future__ import annotations
@@ -76,7 +82,11 @@ def ping_pong(n: int = 2000) -> dict:
     return {"p50": p50, "p99": p99}
 
 
-def scenario(n: int, duration: float, port: int) -> str:
+def scenario(n: int, duration: float, port: int, spacing: float) -> str:
+    """A grid fleet `spacing` apart; beyond 2 m, a grid template of that spacing too (the
+    fleet keeps its density instead of closing up to the paper's d)."""
+    template = (f'[formation]\nshape = "grid"\nspacing = {spacing}\n' if spacing > 2.0
+                else "")
     return f"""
 [scenario]
 name = "bench"
@@ -89,11 +99,11 @@ rate = 100.0
 [fleet]
 count = {n}
 layout = "grid"
-spacing = 2.0
-[network]
+spacing = {spacing}
+{template}[network]
 world_listen = ["tcp/127.0.0.1:{port}"]
 [runtime]
-join_timeout = 120.0
+join_timeout = 180.0
 """
 
 
@@ -112,13 +122,14 @@ def _sample(pids: dict[int, str], usage: dict[int, dict], stop: threading.Event)
                           "peak_rss_mib": rss}
 
 
-def launch(n: int, clock: str, duration: float) -> dict:
+def launch(n: int, clock: str, duration: float, python: str = sys.executable,
+           spacing: float = 2.0) -> dict:
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "bench.toml"
-        config.write_text(scenario(n, duration, port))
+        config.write_text(scenario(n, duration, port, spacing))
         out = Path(tmp) / "run.mcap"
-        proc = subprocess.Popen([sys.executable, "-m", "zformation", "launch", str(config),
+        proc = subprocess.Popen([python, "-m", "zformation", "launch", str(config),
                                  "--out", str(out), "--clock", clock],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         pids: dict[int, str] = {}
@@ -153,8 +164,12 @@ def launch(n: int, clock: str, duration: float) -> dict:
                        "cpu_percent_mean": 100 * sum(u["cpu_s"] for u in us) / len(us) / wall,
                        "peak_rss_mib_mean": sum(u["peak_rss_mib"] for u in us) / len(us)}
                 for role, us in by_role.items()}
-    row = {"robots": n, "clock": clock, "ticks": len(truth) - 1, "wall_s": wall,
-           "ticks_per_second": (len(truth) - 1) / span, "processes": per_role}
+    ticks = len(truth) - 1
+    robots = by_role.get("robot", [])
+    row = {"robots": n, "clock": clock, "spacing": spacing, "ticks": ticks, "wall_s": wall,
+           "ticks_per_second": ticks / span, "processes": per_role,
+           "robot_cpu_ms_per_tick": (1e3 * sum(u["cpu_s"] for u in robots) / len(robots)
+                                     / max(1, ticks)) if robots else None}
     row["end_event_recorded"] = bool(end)
     row["sent_by_world_and_robots"] = sent
     row["recorder"] = raw.metadata.get("zformation.recorder")
@@ -166,40 +181,58 @@ def launch(n: int, clock: str, duration: float) -> dict:
     return row
 
 
+def sizes(text: str) -> tuple[int, ...]:
+    return tuple(int(n) for n in text.split(",") if n)
+
+
+def describe(code: str, row: dict, pp: dict) -> str:
+    n, cpu = row["robots"], row["robot_cpu_ms_per_tick"]
+    head = f"{code:8s} {row['clock']:8s} {n:3d} robots ({row['spacing']:g} m):"
+    if row["clock"] == "lockstep":
+        return f"{head} {row['ticks_per_second']:.0f} ticks/s, robot CPU {cpu:.2f} ms/tick"
+    lat = row["latency"]
+    if lat is None:
+        return (f"{head} the world's end event never reached the log (overloaded); "
+                f"recorder {row['recorder']}")
+    return (f"{head} latency p50 {lat['p50'] * 1e3:.2f} ms ({lat['p50'] / pp['p50']:.0f}x "
+            f"ping-pong), p99 {lat['p99'] * 1e3:.2f} ms, max {lat['max'] * 1e3:.1f} ms; missed "
+            f"{row['missed_periods']} of {row['commands_expected']} periods "
+            f"({row['skipped_ticks']} ticks skipped); robot CPU {cpu:.2f} ms/tick, "
+            f"{row['processes']['robot']['peak_rss_mib_mean']:.0f} MiB each")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--out", default="bench/results/runtime.json")
     parser.add_argument("--quick", action="store_true", help="shorter runs, fewer sizes")
     parser.add_argument("--lockstep", default="4,16", help="robot counts for lockstep")
-    parser.add_argument("--realtime", default="4,16,32,64", help="robot counts for real time")
+    parser.add_argument("--realtime", default="4,16,32", help="real time, compact grid")
+    parser.add_argument("--sparse", default="64", help="real time, 4 m grid template")
+    parser.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
+    parser.add_argument("--baseline", help="interpreter of the older code to run beside")
+    parser.add_argument("--baseline-seconds", type=float, default=30.0)
     args = parser.parse_args()
-    rows = []
+    load_at_start = os.getloadavg()
     pp = ping_pong()
     print(f"bare Zenoh ping-pong, one way: p50 {pp['p50'] * 1e3:.3f} ms, "
           f"p99 {pp['p99'] * 1e3:.3f} ms", flush=True)
-    lock_sizes = (4,) if args.quick else tuple(int(n) for n in args.lockstep.split(",") if n)
-    real_sizes = (4,) if args.quick else tuple(int(n) for n in args.realtime.split(",") if n)
-    for n in lock_sizes:
-        row = launch(n, "lockstep", 30.0)
-        rows.append(row)
-        print(f"lockstep {n:3d} robots: {row['ticks_per_second']:.0f} ticks/s", flush=True)
-    for n in real_sizes:
-        row = launch(n, "realtime", 10.0 if args.quick else 30.0)
-        rows.append(row)
-        lat = row["latency"]
-        if lat is None:
-            print(f"realtime {n:3d} robots: the world's end event never reached the log "
-                  f"(overloaded); recorder {row['recorder']}", flush=True)
-            continue
-        print(f"realtime {n:3d} robots: latency p50 {lat['p50'] * 1e3:.2f} ms "
-              f"({lat['p50'] / pp['p50']:.0f}x ping-pong), p99 {lat['p99'] * 1e3:.2f} ms, "
-              f"max {lat['max'] * 1e3:.1f} ms; missed {row['missed_periods']} of "
-              f"{row['commands_expected']} periods ({row['skipped_ticks']} ticks skipped); "
-              f"robot CPU "
-              f"{row['processes']['robot']['cpu_percent_mean']:.1f} % and "
-              f"{row['processes']['robot']['peak_rss_mib_mean']:.0f} MiB each", flush=True)
+    quick = args.quick
+    plan = [("lockstep", n, 2.0) for n in ((4,) if quick else sizes(args.lockstep))]
+    plan += [("realtime", n, 2.0) for n in ((4,) if quick else sizes(args.realtime))]
+    plan += [("realtime", n, 4.0) for n in (() if quick else sizes(args.sparse))]
+    codes = [("current", sys.executable, 10.0 if quick else args.seconds)]
+    if args.baseline:
+        codes.append(("baseline", args.baseline, 10.0 if quick else args.baseline_seconds))
+    rows = []
+    for clock, n, spacing in plan:
+        for code, python, seconds in codes:  # old and new one after the other, per size
+            row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python, spacing)
+            row["code"] = code
+            rows.append(row)
+            print(describe(code, row, pp), flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
+               "load_average_at_start": load_at_start}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "ping_pong": pp, "rows": rows},
                                          indent=2))

@@ -1,4 +1,4 @@
-"""Real-time scheduling: staggered senses, a world that catches up, a robot that catches up.
+"""Real-time scheduling: senses in phase groups, a world that catches up, a robot that catches up.
 
 Each test launches the paper's Fig. 5 scenario in real time for a few seconds on its own
 loopback port, and reads the recorder's log (log time = arrival at the recorder).
@@ -54,20 +54,28 @@ def end_detail(out) -> dict:
 
 
 @pytest.mark.timeout(180)
-def test_senses_are_staggered_over_the_period_unless_asked_together(processes, free_port,
-                                                                     tmp_path):
-    proc, _, out = launch(processes, tmp_path, free_port, 4.0)
+def test_senses_go_in_phase_groups_staggered_or_together(processes, free_port, tmp_path):
+    # (the recorder's view of when senses went out, on a shared machine: so loosely)
+    proc, _, out = launch(processes, tmp_path, free_port, 4.0,
+                          "--set", "runtime.phase_groups=2")
+    assert proc.wait(120) == 0, proc.text()
+    # robot k of 4 in group k mod 2, at that group's half of the period
+    offsets = np.median(sense_offsets(out), axis=0)
+    np.testing.assert_allclose(offsets, [0, PERIOD / 2, 0, PERIOD / 2], atol=0.006)
+    assert end_detail(out)["commands_expected"] > 0
+
+    (tmp_path / "rt.mcap").unlink()
+    proc, _, out = launch(processes, tmp_path, free_port, 4.0,
+                          "--set", 'runtime.sense_phase="staggered"')
     assert proc.wait(120) == 0, proc.text()
     offsets = np.median(sense_offsets(out), axis=0)
-    # robot k of 4 is sensed k/4 of a period after robot 0 (the recorder's view, so loosely)
-    np.testing.assert_allclose(offsets, [k * PERIOD / 4 for k in range(4)], atol=0.004)
-    assert end_detail(out)["commands_expected"] > 0
+    np.testing.assert_allclose(offsets, [k * PERIOD / 4 for k in range(4)], atol=0.006)
 
     (tmp_path / "rt.mcap").unlink()
     proc, _, out = launch(processes, tmp_path, free_port, 4.0,
                           "--set", 'runtime.sense_phase="together"')
     assert proc.wait(120) == 0, proc.text()
-    assert np.abs(np.median(sense_offsets(out), axis=0)).max() < 0.004
+    assert np.abs(np.median(sense_offsets(out), axis=0)).max() < 0.006
 
 
 @pytest.mark.timeout(180)

@@ -94,6 +94,12 @@ def assert_same_trajectory(run, batch) -> None:
         f"robot {run.ids[worst[1]]}")
 
 
+def start_router(processes, port: int) -> None:
+    """`zformation router` on `port`, listening before this returns."""
+    processes.start(zf("router", "--listen", endpoint(port)), "router")
+    wait_listening(port, STARTUP)
+
+
 class Observer:
     """A Zenoh session in the test process that timestamps (monotonic) what the fleet
     publishes: truth, events, commands and liveliness tokens."""
@@ -253,10 +259,12 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
 def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
                                                                duration):
     """SIGKILL the world: every robot says "world lost" within 1 s and sends no command;
-    a new world on the same port runs the scenario with all four robots to the end."""
+    a new world on the same router runs the scenario with all four robots to the end.
+    (The routed star of `launch`: a router of its own, the world one of its clients.)"""
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
-    wait_listening(free_port, STARTUP)
+    start_router(processes, free_port)
+    world = processes.start(zf("world", FIG5, "--clock", clock, *sets,
+                               "--connect", endpoint(free_port)), "world")
     with Observer(free_port) as obs:
         obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
@@ -273,12 +281,13 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
         all_noticed = time.monotonic()
         obs.wait_for("the world's token gone", lambda: f"zf/{FLEET}/alive/world"
                      not in obs.tokens, 10)
-        with obs.cond:  # the observer still hears the robots directly
+        with obs.cond:  # the observer still hears the robots, through the router
             robot_tokens = {t for t in obs.tokens if "/alive/robot/" in t}
         assert robot_tokens == {f"zf/{FLEET}/alive/robot/{i}" for i in IDS}, robot_tokens
         assert world.wait(5) == -signal.SIGKILL
 
-        again = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world again")
+        again = processes.start(zf("world", FIG5, "--clock", clock, *sets,
+                                   "--connect", endpoint(free_port)), "world again")
         back_at = obs.wait_for("a new world's token", lambda: next(
             (at for at, key, alive in obs.token_changes if key == f"zf/{FLEET}/alive/world"
              and alive and at > killed_at), None), STARTUP)
@@ -302,8 +311,9 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
 def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
     sets = ["--set", "scenario.duration=30", "--set", "runtime.on_world_lost=exit",
             *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
-    wait_listening(free_port, STARTUP)
+    start_router(processes, free_port)
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets,
+                               "--connect", endpoint(free_port)), "world")
     with Observer(free_port) as obs:
         obs.wait_connected()
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
@@ -451,12 +461,26 @@ def sense(rid, tick=0):
             "obstacles": [circle()], "clock": "lockstep", "members": list(IDS)}
 
 
-def state(rid, tick=0):
-    body = {"v": 1, "id": rid, "tick": tick, "t": tick / 20.0, "seq": tick + 1,
+def state(rid, tick=0):  # its offset point in cell (0, 0), where the key says it is
+    return {"v": 1, "id": rid, "tick": tick, "t": tick / 20.0, "seq": tick + 1,
             "pose": [1.5, 0.4, 0.3], "obstacles": [circle()], "velocity": [0.1, 0.0],
             "stamp": time.time()}
-    body["crc"] = zlib.crc32(pack(body))
-    return body
+
+
+CRC_TAIL = b"\xa3crc\xc4\x04"  # the README: "crc" last, 4 bytes of CRC-32 of what precedes
+
+
+def seal(body):
+    """A state's bytes, its CRC over every byte before the "crc" key."""
+    data = pack({**body, "crc": b"\0\0\0\0"})
+    head = data[:-len(CRC_TAIL) - 4]
+    return head + CRC_TAIL + zlib.crc32(head).to_bytes(4, "big")
+
+
+def encode(kind, body):
+    """Wire bytes of a (maybe mutated) message: states sealed, so that only the mutation
+    is wrong."""
+    return seal(body) if kind == "state" else pack(body)
 
 
 def cmd(rid, tick=0):
@@ -486,7 +510,7 @@ COMMON = ["random_bytes", "truncated", "not_a_map", "bad_version", "missing_fiel
 SPECIFIC = {"sense": ["id_mismatch", "past_tick", "future_tick", "bad_obstacle", "bad_clock",
                       "bad_members"],
             "state": ["id_mismatch", "past_tick", "future_tick", "bad_crc", "no_crc",
-                      "bad_obstacle", "huge_obstacles"],
+                      "bad_obstacle", "huge_obstacles", "wrong_cell"],
             "cmd": ["id_mismatch", "past_tick", "future_tick", "huge_value"],
             "events": ["bad_kind", "bad_detail"],
             "impair": ["bad_links", "bad_change_type", "bad_change"]}
@@ -494,14 +518,6 @@ SPECIFIC = {"sense": ["id_mismatch", "past_tick", "future_tick", "bad_obstacle",
 
 def huge(big):
     return [None] * (2**20 + 1 if big else rng.choice([1000, 5000, 20000]))
-
-
-def reseal(kind, body):
-    """A state's CRC recomputed after a mutation, so that only the mutation is wrong."""
-    if kind == "state":
-        body.pop("crc", None)
-        body["crc"] = zlib.crc32(pack(body))
-    return body
 
 
 def entry(kind, rid, other):
@@ -513,7 +529,7 @@ def entry(kind, rid, other):
     if cat == "random_bytes":
         return cat, rng.randbytes(rng.randrange(0, 64))
     if cat == "truncated":
-        data = pack(b)
+        data = encode(kind, b)
         return cat, data[:rng.randrange(0, len(data))]
     if cat == "not_a_map":
         return cat, pack(rng.choice([[1, 2, 3], 7, "state", None, 1.5, b"\x81\xa1v\x01", [b]]))
@@ -522,10 +538,10 @@ def entry(kind, rid, other):
             del b["v"]
         else:
             b["v"] = rng.choice(BAD_VERSIONS)
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "missing_field":
         del b[rng.choice([k for k in b if k not in ("v", "crc", "detail", "id", "links")])]
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "wrong_type":
         if kind == "impair":
             b["change"] = rng.choice(["loss", 1, None, [1]])
@@ -542,7 +558,7 @@ def entry(kind, rid, other):
                 n = len(b[field])
                 b[field] = rng.choice([["x"] * n, [True] * n, [0.0] * (n + 1), [0.0], "0,0",
                                        {"x": 0}, None])
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "non_finite":
         if kind == "impair":
             b["change"] = {rng.choice(["loss", "delay", "range"]): rng.choice(NONFINITE)}
@@ -560,7 +576,7 @@ def entry(kind, rid, other):
         else:
             b[field] = list(b[field])
             b[field][rng.randrange(len(b[field]))] = bad
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "huge_array":
         big = rng.random() < 0.02
         if kind == "impair":
@@ -571,27 +587,30 @@ def entry(kind, rid, other):
             b["members"] = list(range(70000))
         else:
             b[rng.choice(VECTORS[kind])] = huge(big)
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "huge_obstacles":
         b["obstacles"] = [circle()] * 1025
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "id_mismatch":
         b["id"] = other
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat in ("past_tick", "future_tick"):
         def at(tick, build=BUILD[kind], past=cat == "past_tick"):
             if past:
                 k = rng.randrange(0, max(1, tick - PAST))
             else:
                 k = tick + FAR + rng.choice([0, 1, 10**6, 2**40, 2**62])
-            return pack(build(rid, k))
+            return encode(kind, build(rid, k))
         return cat, at
     if cat == "bad_crc":
-        b["crc"] = (b["crc"] + 1 + rng.randrange(1000)) % 2**32
-        return cat, pack(b)
+        data = seal(b)
+        crc = (int.from_bytes(data[-4:], "big") + 1 + rng.randrange(1000)) % 2**32
+        return cat, data[:-4] + crc.to_bytes(4, "big")
     if cat == "no_crc":
-        del b["crc"]
         return cat, pack(b)
+    if cat == "wrong_cell":
+        b["pose"] = [rng.choice([-60.0, 60.0]), 40.0, 0.0]  # not in the key's cell (0, 0)
+        return cat, seal(b)
     if cat == "bad_obstacle":
         b["obstacles"] = [rng.choice([
             {"type": "circle", "center": [0.0, 0.0], "radius": rng.choice([0.0, -1.0])},
@@ -601,7 +620,7 @@ def entry(kind, rid, other):
             {"type": "segment", "start": [0.0, 0.0, 0.0], "end": [1.0, 1.0]},
             {"type": "circle", "center": [0.0], "radius": 1.0},
             "circle", [1, 2], None])]
-        return cat, pack(reseal(kind, b))
+        return cat, encode(kind, b)
     if cat == "bad_clock":
         b["clock"] = rng.choice(["wallclock", "", None, 1, "LOCKSTEP"])
         return cat, pack(b)
@@ -634,8 +653,8 @@ def entry(kind, rid, other):
 
 def main():
     t0 = time.monotonic()
-    targets = [(f"zf/{FLEET}/robot/{rid}/{kind}", kind, rid)
-               for rid in IDS for kind in ("sense", "state", "cmd")]
+    targets = [(f"zf/{FLEET}/robot/{rid}/{kind}" + ("/0/0" if kind == "state" else ""), kind,
+                rid) for rid in IDS for kind in ("sense", "state", "cmd")]
     targets += [(f"zf/{FLEET}/world/events", "events", 0),
                 (f"zf/{FLEET}/control/impair", "impair", 0)]
     corpus = {key: [entry(kind, rid, rng.choice([i for i in IDS if i != rid]))
@@ -782,6 +801,12 @@ def wait_unless_deadlocked(main, workers, progress, everyone, timeout: float,
             raise AssertionError(f"{main.name} did not exit within {timeout:g} s")
 
 
+def state_key(rid: int) -> str:
+    """The key the fuzzer floods robot `rid`'s states on: cell (0, 0), which every robot of
+    paper_fig5 listens to during the fuzzed run."""
+    return f"zf/{FLEET}/robot/{rid}/state/0/0"
+
+
 def fuzz_total(sent: dict[str, dict[str, int]], key: str, skip: tuple[str, ...] = ()) -> int:
     return sum(n for cat, n in sent.get(key, {}).items() if cat not in skip)
 
@@ -831,7 +856,8 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
 @pytest.mark.slow
 def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run):
     sent, summary = fuzz_run.sent, fuzz_run.summary
-    keys = [f"zf/{FLEET}/robot/{i}/{leaf}" for i in IDS for leaf in ("sense", "state", "cmd")]
+    keys = [f"zf/{FLEET}/robot/{i}/{leaf}" for i in IDS for leaf in ("sense", "cmd")]
+    keys += [state_key(i) for i in IDS]
     keys += [f"zf/{FLEET}/world/events", f"zf/{FLEET}/control/impair"]
     for key in keys:
         assert fuzz_total(sent, key) >= FUZZ_PER_KEY, (key, sent.get(key))
@@ -866,7 +892,8 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
 
     # The recorder writes everything as it came and counts what does not decode as its key
     # says: all but the forgeries that only the receivers' state can tell.
-    semantic = ("id_mismatch", "past_tick", "future_tick", "huge_value", "bad_change")
+    semantic = ("id_mismatch", "past_tick", "future_tick", "huge_value", "bad_change",
+                "wrong_cell")
     must = sum(fuzz_total(sent, key, skip=semantic) for key in sent)
     total, reasons = rejected_line(fuzz_run.recorder, "recorder")
     assert total == must, (must, total, reasons)
@@ -878,13 +905,13 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
         must += fuzz_total(sent, events) + fuzz_total(sent, impair)
         for j in IDS:
             skip = ("past_tick",) if j != rid else ("past_tick", "future_tick")
-            must += fuzz_total(sent, f"zf/{FLEET}/robot/{j}/state", skip)
-        most = must + sum(sent[f"zf/{FLEET}/robot/{j}/state"].get("past_tick", 0) for j in IDS)
+            must += fuzz_total(sent, state_key(j), skip)
+        most = must + sum(sent[state_key(j)].get("past_tick", 0) for j in IDS)
         total, reasons = rejected_line(text, f"robot {rid}")
         assert must <= total <= most + 200, (rid, must, total, most, reasons)
         for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
                        "id_mismatch", "old_tick", "future_tick", "bad_crc", "no_crc",
-                       "bad_obstacle", "bad_impair"):
+                       "bad_obstacle", "bad_impair", "wrong_cell"):
             assert reasons.get(reason, 0) > 0, (rid, reason, reasons)
         report.append(f"robot {rid}: {total} {reasons}")
     # ... and the log says the same: robots in their last /links report, world, recorder

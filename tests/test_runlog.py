@@ -6,6 +6,7 @@ of zformation's own reader.
 """
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -79,8 +80,9 @@ def test_topics_and_message_counts(run_file):
     counts = Counter(topic for topic, *_ in messages)
     assert counts["zf/paper/world/truth"] == 101  # 5 s at 20 Hz, both ends
     assert counts["zf/paper/world/obstacles"] == 1
-    for rid in range(4):
-        assert counts[f"zf/paper/robot/{rid}/state"] == 100
+    for rid in range(4):  # in the cell of its offset point each tick (fig5 stays in 4 cells)
+        states = {t: n for t, n in counts.items() if t.startswith(f"zf/paper/robot/{rid}/state/")}
+        assert sum(states.values()) == 100 and len(states) <= 4, states
     assert all(topic.startswith("zf/paper/") for topic in counts)
     assert {encoding for _, encoding, *_ in messages} == {"msgpack"}
 
@@ -115,8 +117,15 @@ def test_obstacles_and_state_payloads(run_file, config):
     assert obstacles["v"] == 1
     assert obstacles["obstacles"] == [o.to_dict() for o in config.obstacles]
     for rid in range(4):
-        states = [msgpack.unpackb(d) for t, _, _, d in messages
-                  if t == f"zf/paper/robot/{rid}/state"]
+        states = [(t, msgpack.unpackb(d)) for t, _, _, d in messages
+                  if t.startswith(f"zf/paper/robot/{rid}/state/")]
+        side, offset = config.control.interaction_range, config.control.offset
+        for topic, s in states:  # the key names the cell of the state's offset point
+            x, y, theta = s["pose"]
+            cell = (math.floor((x + offset * math.cos(theta)) / side),
+                    math.floor((y + offset * math.sin(theta)) / side))
+            assert topic == f"zf/paper/robot/{rid}/state/{cell[0]}/{cell[1]}"
+        states = [s for _, s in states]
         assert {s["id"] for s in states} == {rid}
         assert [s["tick"] for s in states] == list(range(100))
 

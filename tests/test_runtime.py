@@ -151,12 +151,16 @@ def test_realtime_launch_reaches_the_batch_formation(processes, free_port, tmp_p
 SUBSCRIBER = r'''
 """Watch a fleet's robot states: zenoh and msgpack only, from the README's wire protocol."""
 import json
+import math
 import sys
 import threading
 import time
+import zlib
 
 import msgpack
 import zenoh
+
+OFFSET, CELL = 0.2, 5.0  # control.offset, and the cell side: control.interaction_range
 
 endpoint, fleet, count, distinct = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 config = zenoh.Config()
@@ -174,9 +178,12 @@ def is_number(x):
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def check(key, m):
+def check(key, data, m):
     if not isinstance(m, dict) or m.get("v") != 1:
         return "not a v1 map"
+    tail = len(b"\xa3crc\xc4\x04") + 4
+    if m.get("crc") != zlib.crc32(data[:-tail]).to_bytes(4, "big"):
+        return "crc"
     if not isinstance(m.get("id"), int) or key.split("/")[3] != str(m["id"]):
         return "id"
     if not isinstance(m.get("tick"), int):
@@ -190,14 +197,20 @@ def check(key, m):
         return "pose"
     if not isinstance(m.get("obstacles"), list):
         return "obstacles"
+    x, y, theta = pose
+    cell = [math.floor((x + OFFSET * math.cos(theta)) / CELL),
+            math.floor((y + OFFSET * math.sin(theta)) / CELL)]
+    if key.split("/")[5:] != [str(c) for c in cell]:
+        return f"cell {key.split('/')[5:]} != {cell}"
     return None
 
 
 def on_sample(sample):
     key = str(sample.key_expr)
     try:
-        m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-        problem = check(key, m)
+        data = sample.payload.to_bytes()
+        m = msgpack.unpackb(data, raw=False)
+        problem = check(key, data, m)
     except Exception as exc:
         m, problem = None, f"undecodable: {exc!r}"
     with lock:
@@ -223,7 +236,7 @@ while True:  # the world may not listen yet
         if time.monotonic() > deadline:
             raise
         time.sleep(0.1)
-subscriber = session.declare_subscriber(f"zf/{fleet}/robot/*/state", on_sample)
+subscriber = session.declare_subscriber(f"zf/{fleet}/robot/*/state/*/*", on_sample)
 print(json.dumps({"subscribed": True}), flush=True)
 finished = done.wait(60.0)
 subscriber.undeclare()
@@ -250,7 +263,7 @@ def test_readme_subscriber_decodes_every_robot_state(processes, free_port, tmp_p
     first = [line for line in lines if "id" in line]
     assert sorted(line["id"] for line in first) == list(IDS)  # one line per robot
     for line in first:
-        assert line["key"] == f"zf/{FLEET}/robot/{line['id']}/state"
+        assert line["key"].startswith(f"zf/{FLEET}/robot/{line['id']}/state/")
     summary = lines[-1]
     assert summary["done"] and not summary["problems"]
     assert sorted(summary["seqs"]) == [str(i) for i in IDS]

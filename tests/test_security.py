@@ -319,7 +319,8 @@ def test_acl_table() -> None:
         "operator": {f"{ROOT}/control/*"},
     }
     for k in ROBOT_IDS:
-        expected[f"robot-{k}"] = {f"{ROOT}/robot/{k}/{leaf}" for leaf in ("state", "cmd", "links")}
+        expected[f"robot-{k}"] = {f"{ROOT}/robot/{k}/{leaf}"
+                                  for leaf in ("state/**", "cmd", "links")}
     assert puts == expected  # in particular: no "*" (anyone) and no "recorder" may put
 
 
@@ -419,16 +420,21 @@ def test_the_router_acl_is_what_stops_the_forgery(certs: Path, tmp_path: Path) -
             assert inbox.wait_for(lambda s: (f"{ROOT}/robot/2/cmd", b"forged-noacl") in s, TIMEOUT)
 
 
+def leaf_key(key: str) -> str:
+    """A state key without its cell: zf/<fleet>/robot/<k>/state."""
+    return key.rsplit("/", 2)[0] if "/state/" in key else key
+
+
 # (certificate, key it must not put, key it may put) — the rest of the role table.
 ROLE_CASES = [
-    ("robot-1", f"{ROOT}/robot/2/state", f"{ROOT}/robot/1/state"),
+    ("robot-1", f"{ROOT}/robot/2/state/0/0", f"{ROOT}/robot/1/state/0/0"),
     ("robot-1", f"{ROOT}/robot/1/sense", f"{ROOT}/robot/1/links"),
-    ("robot-1", f"{ROOT}/world/truth", f"{ROOT}/robot/1/state"),
-    ("robot-1", f"{ROOT}/world/events", f"{ROOT}/robot/1/state"),
-    ("robot-1", f"{ROOT}/control/impair", f"{ROOT}/robot/1/state"),
+    ("robot-1", f"{ROOT}/world/truth", f"{ROOT}/robot/1/state/-3/7"),
+    ("robot-1", f"{ROOT}/world/events", f"{ROOT}/robot/1/state/0/-1"),
+    ("robot-1", f"{ROOT}/control/impair", f"{ROOT}/robot/1/state/2/2"),
     ("robot-2", f"{ROOT}/robot/1/links", f"{ROOT}/robot/2/links"),
     ("world", f"{ROOT}/robot/1/cmd", f"{ROOT}/robot/3/sense"),
-    ("world", f"{ROOT}/robot/2/state", f"{ROOT}/world/obstacles"),
+    ("world", f"{ROOT}/robot/2/state/0/0", f"{ROOT}/world/obstacles"),
     ("operator", f"{ROOT}/world/events", f"{ROOT}/control/impair"),
 ]
 
@@ -611,7 +617,7 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
             deadline = time.monotonic() + 20.0
             ok = exited = False
             while not (ok or exited) and time.monotonic() < deadline:
-                ok = inbox.wait_for(lambda s: wanted <= {key for key, _ in s}, 0.25)
+                ok = inbox.wait_for(lambda s: wanted <= {leaf_key(key) for key, _ in s}, 0.25)
                 exited = any(p.poll() is not None for p in procs.values())
             got = inbox.keys()
         if not ok:
@@ -622,6 +628,7 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
                 for name, proc in procs.items()
                 if proc.poll() is not None
             }
+            got = {leaf_key(key) for key in got}
             pytest.fail(f"missing keys {sorted(wanted - got)}; exited early: {early}")
     finally:
         for proc in procs.values():

@@ -96,7 +96,7 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    mode: str = "peer"
+    mode: str = "client"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     world_listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
@@ -110,7 +110,15 @@ class RuntimeConfig:
     world_timeout: float = 1.0
     on_world_lost: str = "wait"
     join_timeout: float = 30.0
-    sense_phase: str = "staggered"
+    sense_phase: str = "groups"
+    phase_groups: int = 4
+    cell_size: float | None = None  # None: control.interaction_range
+    cell_margin: float = 1.0
+    lockstep_timeout: float = 10.0
+
+    def cell_side(self, interaction_range: float) -> float:
+        """Side of the state keys' cells [m]: at least c, so that a window hears N_i^α."""
+        return self.cell_size if self.cell_size is not None else interaction_range
 
 
 @dataclass(frozen=True)
@@ -427,7 +435,7 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
 def _network(raw: dict) -> NetworkConfig:
     t = _Table(raw, "network")
     out = NetworkConfig(
-        mode=t.string("mode", "peer", ("peer", "client")),
+        mode=t.string("mode", "client", ("peer", "client")),
         listen=_endpoints(t, "listen"),
         connect=_endpoints(t, "connect"),
         world_listen=_endpoints(t, "world_listen", ("tcp/127.0.0.1:7447",)),
@@ -468,7 +476,11 @@ def _runtime(raw: dict) -> RuntimeConfig:
         world_timeout=t.number("world_timeout", 1.0, low=0.0, low_open=True),
         on_world_lost=t.string("on_world_lost", "wait", ("wait", "exit")),
         join_timeout=t.number("join_timeout", 30.0, low=0.0, low_open=True),
-        sense_phase=t.string("sense_phase", "staggered", ("staggered", "together")))
+        sense_phase=t.string("sense_phase", "groups", ("groups", "staggered", "together")),
+        phase_groups=t.integer("phase_groups", 4, low=1),
+        cell_size=t.number("cell_size", None, low=0.0, low_open=True),
+        cell_margin=t.number("cell_margin", 1.0, low=0.0),
+        lockstep_timeout=t.number("lockstep_timeout", 10.0, low=0.0, low_open=True))
     t.done()
     return out
 
@@ -518,6 +530,10 @@ def parse_config(raw: dict) -> Config:
         runtime=_runtime(raw.get("runtime", {})),
         links=parse_links(raw.get("links")),
         formation=formation)
+    cell = config.runtime.cell_side(control.interaction_range)
+    if cell < control.interaction_range:
+        raise ConfigError("runtime.cell_size", f"must be at least control.interaction_range "
+                                               f"({control.interaction_range:g} m): {cell:g}")
     if formation.shape is not None or formation.offsets:
         from zformation.control.formation import validate_template
 

@@ -14,7 +14,7 @@ subjects), so this script writes one subject and one rule per robot.  Policy
   liveliness tokens and liveliness subscribers on ``zf/FLEET/alive/**`` and query them,
   and receive every publication under ``zf/FLEET/**`` (router egress);
 * ``world`` may put ``robot/*/sense`` and ``world/*`` (truth, obstacles, events);
-* ``robot-k`` may put ``robot/k/state``, ``robot/k/cmd``, ``robot/k/links``;
+* ``robot-k`` may put ``robot/k/state/**`` (its state, in any cell), ``robot/k/cmd``, ``robot/k/links``;
 * ``operator`` may put ``control/*`` (impair, stop);
 * ``recorder`` puts nothing; it may declare the queryable ``recorder/sync`` and reply
   there, and everyone may query it (a node about to leave asks the recorder whether it
@@ -95,7 +95,8 @@ def access_control(fleet: str, robot_ids: list[int]) -> dict:
                 f"{name}-put",
                 ["put"],
                 ["ingress"],
-                [f"{root}/robot/{k}/state", f"{root}/robot/{k}/cmd", f"{root}/robot/{k}/links"],
+                [f"{root}/robot/{k}/state/**", f"{root}/robot/{k}/cmd",
+                 f"{root}/robot/{k}/links"],
             )
         )
         subjects.append({"id": name, "cert_common_names": [name]})

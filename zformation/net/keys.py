@@ -1,11 +1,32 @@
-"""Zenoh key expressions of a fleet (the wire protocol in the README)."""
+"""Zenoh key expressions of a fleet (the wire protocol in the README): builders and parsers."""
 
 from __future__ import annotations
 
+from zformation.net.cells import Cell
+
 
 def robot_key(fleet: str, robot_id: int, leaf: str) -> str:
-    """zf/<fleet>/robot/<id>/<leaf>, leaf in sense, state, cmd, links."""
+    """zf/<fleet>/robot/<id>/<leaf>, leaf in sense, cmd, links."""
     return f"zf/{fleet}/robot/{robot_id}/{leaf}"
+
+
+def state_key(fleet: str, robot_id: int, cell: Cell) -> str:
+    """zf/<fleet>/robot/<id>/state/<cx>/<cy>: robot id's state, published in its cell."""
+    return f"zf/{fleet}/robot/{robot_id}/state/{cell[0]}/{cell[1]}"
+
+
+def cell_states(fleet: str, cell: Cell) -> str:
+    """Every robot's states published in `cell` (a subscription of the robots near it)."""
+    return f"zf/{fleet}/robot/*/state/{cell[0]}/{cell[1]}"
+
+
+def all_states(fleet: str) -> str:
+    """Every state of the fleet, whatever its cell (the recorder, a foreign subscriber)."""
+    return f"zf/{fleet}/robot/*/state/*/*"
+
+
+def commands(fleet: str) -> str:
+    return f"zf/{fleet}/robot/*/cmd"
 
 
 def world_key(fleet: str, leaf: str) -> str:
@@ -16,6 +37,23 @@ def world_key(fleet: str, leaf: str) -> str:
 def alive_key(fleet: str, role: str, name: str | int = "") -> str:
     """Liveliness token key: zf/<fleet>/alive/<role>[/<name>]."""
     return f"zf/{fleet}/alive/{role}" + (f"/{name}" if name != "" else "")
+
+
+def all_alive(fleet: str) -> str:
+    return f"zf/{fleet}/alive/**"
+
+
+def parse_alive(key: str) -> tuple[str, int | None] | None:
+    """(role, robot id or None) of a zf/<fleet>/alive/<role>[/<id>] token, else None:
+    ("robot", 3), ("world", None), ("recorder", None)."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != "zf" or parts[2] != "alive":
+        return None
+    if parts[3] == "robot":
+        if len(parts) == 5 and parts[4].isdigit():
+            return "robot", int(parts[4])
+        return None
+    return (parts[3], None) if len(parts) == 4 else None
 
 
 def control_key(fleet: str, leaf: str) -> str:
@@ -34,8 +72,21 @@ def fleet_prefix(fleet: str) -> str:
 
 
 def parse_robot_key(key: str) -> tuple[int, str] | None:
-    """(id, leaf) of a zf/<fleet>/robot/<id>/<leaf> key, else None."""
+    """(id, leaf) of a zf/<fleet>/robot/<id>/<leaf>[/<cx>/<cy>] key, else None."""
     parts = key.split("/")
-    if len(parts) == 5 and parts[0] == "zf" and parts[2] == "robot" and parts[3].isdigit():
+    if len(parts) in (5, 7) and parts[0] == "zf" and parts[2] == "robot" and parts[3].isdigit():
+        if len(parts) == 7 and parts[4] != "state":
+            return None
         return int(parts[3]), parts[4]
     return None
+
+
+def parse_state_cell(key: str) -> Cell | None:
+    """The cell of a state key, else None."""
+    parts = key.split("/")
+    if len(parts) != 7 or parts[4] != "state":
+        return None
+    try:
+        return int(parts[5]), int(parts[6])
+    except ValueError:
+        return None

@@ -135,13 +135,17 @@ class Sense:
                    _vector(o.get("pose"), 3, "pose"), _obstacles(o), clock, tuple(members))
 
 
+CRC_TAIL = b"\xa3crc\xc4\x04"  # msgpack of the key "crc" and a 4-byte bin header
+
+
 @dataclass(frozen=True)
 class State:
-    """Robot i → everyone: what the paper's robots share (pose and detected obstacles).
+    """Robot i → the robots near it: what the paper's robots share (pose and obstacles).
 
     velocity: the offset-point velocity u_i last commanded (for delay compensation);
-    stamp: the sender's wall clock (s) when published; crc: CRC-32 of the map packed
-    without it (last key), so that a corrupted state is rejected.
+    stamp: the sender's wall clock (s) when published; crc: the last field, 4 bytes
+    (big-endian CRC-32 of every byte of the payload before the "crc" key), so that a
+    corrupted state is rejected without packing it again.
     """
 
     id: int
@@ -154,20 +158,22 @@ class State:
     stamp: float = 0.0
 
     def encode(self) -> bytes:
-        body = {"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t, "seq": self.seq,
-                "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles],
-                "velocity": list(self.velocity), "stamp": self.stamp}
-        body["crc"] = zlib.crc32(pack(body))
-        return pack(body)
+        data = pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
+                     "seq": self.seq, "pose": list(self.pose),
+                     "obstacles": [o.to_dict() for o in self.obstacles],
+                     "velocity": list(self.velocity), "stamp": self.stamp,
+                     "crc": b"\0\0\0\0"})
+        body = data[:-len(CRC_TAIL) - 4]
+        return body + CRC_TAIL + zlib.crc32(body).to_bytes(4, "big")
 
     @classmethod
     def decode(cls, data: bytes) -> State:
-        o = unpack(data)
-        crc = o.pop("crc", None)
-        if crc is None:
+        if data[-len(CRC_TAIL) - 4:-4] != CRC_TAIL:
+            unpack(data)  # says why if it is not even a message
             raise MessageError("no_crc")
-        if crc != zlib.crc32(pack(o)):
+        if zlib.crc32(data[:-len(CRC_TAIL) - 4]) != int.from_bytes(data[-4:], "big"):
             raise MessageError("bad_crc")
+        o = unpack(data)
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
                    _vector(o.get("pose"), 3, "pose"), _obstacles(o),
                    _vector(o.get("velocity"), 2, "velocity"), _number(o, "stamp"))
@@ -258,17 +264,22 @@ class Event:
 
 @dataclass(frozen=True)
 class LinkReport:
-    """Robot i → log, about once a second: cumulative diagnostics of its links j → i, and
-    the messages it rejected so far, by reason."""
+    """Robot i → log, about once a second: cumulative diagnostics of its links j → i, the
+    messages it rejected so far, by reason, and how many states reached it in all (from
+    every cell it listens to, re-sends included)."""
 
     id: int
     t: float
     links: dict
     rejected: dict = field(default_factory=dict)
+    delivered: int | None = None
 
     def encode(self) -> bytes:
-        return pack({"v": VERSION, "id": self.id, "t": self.t, "links": self.links,
-                     "rejected": self.rejected})
+        body = {"v": VERSION, "id": self.id, "t": self.t, "links": self.links,
+                "rejected": self.rejected}
+        if self.delivered is not None:
+            body["delivered"] = self.delivered
+        return pack(body)
 
     @classmethod
     def decode(cls, data: bytes) -> LinkReport:
@@ -279,7 +290,8 @@ class LinkReport:
         rejected = o.get("rejected", {})
         if not is_counts(rejected):
             raise MessageError("bad_field", "rejected")
-        return cls(_integer(o, "id"), _number(o, "t"), links, rejected)
+        delivered = _integer(o, "delivered") if "delivered" in o else None
+        return cls(_integer(o, "id"), _number(o, "t"), links, rejected, delivered)
 
 
 def is_counts(value: Any) -> bool:

@@ -36,8 +36,9 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     """A Zenoh config for `role` ("world", "router" or any other node).
 
     Default on one machine: the world listens on network.world_listen, the others connect
-    there, and peers also listen on loopback so that robots exchange states directly.
-    In client mode the world, unless told where to connect, is a router for the others.
+    there as clients, and the world, unless told where to connect, is a router for them
+    (`launch` starts a router of its own instead, and the world connects to it). In peer
+    mode the others also listen on loopback so that robots exchange states directly.
     Multicast scouting is off unless a given Zenoh config file turns it on.
     """
     for key, values in (("--connect", options.connect), ("--listen", options.listen)):
@@ -59,7 +60,7 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     config.insert_json5("mode", json.dumps(mode))
     listen = options.listen or network.listen
     connect = options.connect or network.connect
-    if role in ("world", "router"):
+    if role == "router" or (role == "world" and not (connect and mode == "client")):
         if not path:  # a Zenoh config file owns its listen endpoints
             listen = listen or network.world_listen
     else:
@@ -124,18 +125,18 @@ class Bus:
         self.sent = 0  # messages published through this bus
 
 
-    def publisher(self, key: str) -> zenoh.Publisher:
+    def publisher(self, key: str, express: bool = True) -> zenoh.Publisher:
         """The publisher of `key`, declared on first use. Nodes declare theirs at start:
         a declaration goes to every peer, and a fleet declaring at once on its first tick
-        stalls that tick."""
+        stalls that tick. express: sent at once, never batched (small urgent messages);
+        else Zenoh may batch it with others on the same link (states of a phase group)."""
         pub = self._publishers.get(key)
         if pub is None:
-            # express: sent at once, not batched (control messages are small and urgent)
             # block, never drop: the run log must lose nothing
             pub = self._session.declare_publisher(key,
                                                   congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE,
-                                                  express=True)
+                                                  express=express)
             self._publishers[key] = pub
         return pub
 

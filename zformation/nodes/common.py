@@ -9,6 +9,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from zformation.config import Config
@@ -18,11 +19,13 @@ from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 
 @dataclass(frozen=True)
 class Item:
-    """One thing that reached a node: a sample (key, payload) or a liveliness change."""
+    """One thing that reached a node: a sample (key, payload) or a liveliness change, and
+    the handler of the subscription it came on (nodes that dispatch by subscription)."""
 
     key: str
     payload: bytes = b""
     alive: bool | None = None  # set for liveliness changes
+    handler: Callable[[Item], object] | None = None
 
 
 class Inbox:
@@ -42,6 +45,13 @@ class Inbox:
 
     def liveliness(self, key: str, alive: bool) -> None:
         self._queue.put(Item(key, alive=alive))
+
+    def sink(self, handler: Callable[[Item], object]) -> Callable[[str, bytes], None]:
+        """A subscription's sink whose items carry `handler`, called by the node's thread."""
+        return lambda key, payload: self._queue.put(Item(key, payload, handler=handler))
+
+    def liveliness_sink(self, handler: Callable[[Item], object]) -> Callable[[str, bool], None]:
+        return lambda key, alive: self._queue.put(Item(key, alive=alive, handler=handler))
 
     def get(self, timeout: float) -> Item | None:
         try:

@@ -1,6 +1,7 @@
 """`zformation launch`: the main job, as separate OS processes.
 
-Starts the world, waits for its listener, then the recorder and one process per robot;
+Starts a Zenoh router (the default routed star; with a peer mesh the world is the hub),
+the world, waits for the listener, then the recorder and one process per robot;
 shows progress (simulated time, robots alive); stops everything cleanly at the end or
 on Ctrl-C/SIGTERM (the recorder last, so that the file is finalised); then prints the
 analysis summary and writes the figure.
@@ -72,20 +73,38 @@ class Launcher:
             args += ["--zenoh-config", self.options.zenoh_config]
         return args
 
-    def spawn(self, role: str, args: list[str]) -> Child:
-        cmd = [sys.executable, "-m", "zformation", *args, *self.config_args, *self._net_args()]
+    def spawn(self, role: str, args: list[str], config: bool = True) -> Child:
+        cmd = [sys.executable, "-m", "zformation", *args,
+               *((*self.config_args, *self._net_args()) if config else ())]
         child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
                                              start_new_session=True))
         self.children.append(child)
         say("launch", f"started {role}: pid {child.pid}")
         return child
 
+    def routed(self) -> bool:
+        """The one-machine default: a routed star, every process a client of a router of
+        its own (cheaper than a peer mesh, and the fleet outlives its world); a peer mesh,
+        a given Zenoh config file or given endpoints keep the world the hub."""
+        network, options = self.config.network, self.options
+        mode = options.mode or network.mode
+        return (mode == "client" and not (options.connect or network.connect)
+                and not (options.zenoh_config or network.zenoh_config))
+
     def run(self) -> int:
-        world_args = ["world", "--clock", self.clock, "--expect-recorder"]
-        for e in self.options.listen:
-            world_args += ["--listen", e]
-        world = self.spawn("world", world_args)
         endpoint = (self.options.listen or self.config.network.world_listen)[0]
+        world_args = ["world", "--clock", self.clock, "--expect-recorder"]
+        if self.routed():
+            self.spawn("router", ["router", "--listen", endpoint], config=False)
+            if not _endpoint_ready(endpoint, 15.0):
+                say("launch", f"the router does not listen on {endpoint}")
+                self.shutdown()
+                return 1
+            world_args += ["--connect", endpoint]
+        else:
+            for e in self.options.listen:
+                world_args += ["--listen", e]
+        world = self.spawn("world", world_args)
         if not _endpoint_ready(endpoint, 15.0):
             say("launch", f"the world does not listen on {endpoint}")
             self.shutdown()
@@ -135,10 +154,13 @@ class Launcher:
         return 0
 
     def shutdown(self) -> None:
-        """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last."""
+        """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last
+        but for the router, which carries its messages."""
         recorder = [c for c in self.children if c.role == "recorder"]
-        others = [c for c in self.children if c.role != "recorder"]
-        for group, patience in ((others, STOP_TIMEOUT), (recorder, RECORDER_TIMEOUT)):
+        router = [c for c in self.children if c.role == "router"]
+        others = [c for c in self.children if c.role not in ("recorder", "router")]
+        for group, patience in ((others, STOP_TIMEOUT), (recorder, RECORDER_TIMEOUT),
+                                (router, 0.0)):
             if not self.stop.is_set():
                 _wait_all(group, patience)
             for c in group:

@@ -93,7 +93,8 @@ class RecorderNode:
         """Write what came, as it came; count what does not decode as its key says."""
         self.received += 1
         log.write(key, time.time_ns(), payload)
-        decode = DECODERS.get(key.rsplit("/", 1)[-1])
+        robot = keys.parse_robot_key(key)
+        decode = DECODERS.get(robot[1] if robot is not None else key.rsplit("/", 1)[-1])
         if decode is None:
             self.rejected.add("unknown_key")
             return

@@ -1,10 +1,12 @@
 """`zformation world`: owns the truth, senses for each robot, applies commands (ZOH).
 
-Lockstep: tick k is published (each member's sense, then the truth), and the world advances
-only when every member still alive has sent its command for k. Real time: physics at the
-world rate on the monotonic clock, each robot sensed at the control rate at its own phase
-of the period (staggered by default), commands applied when they arrive, and a watchdog
-that stops a robot whose commands stop coming.
+Lockstep: tick k is published (each member's sense, listing the members in its cell window
+whose states it waits for, then the truth), and the world advances only when every member
+still alive has sent its command for k (a member silent for runtime.lockstep_timeout is
+left out). Real time: physics at the world rate on the monotonic clock, the robots sensed
+at the control rate in a few phase groups spread over the period (so that each group's
+messages travel together), commands applied when they arrive, and a watchdog that stops a
+robot whose commands stop coming.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 from zformation.config import Config
 from zformation.errors import ConfigError
 from zformation.net import keys
+from zformation.net.cells import pose_cell, window
 from zformation.net.links import LinkParams, apply_change
 from zformation.net.messages import (
     Command,
@@ -60,10 +63,14 @@ class WorldNode:
         self.expected = 0  # real time: senses sent, each wanting a command within its period
         self.on_time = 0  # real time: commands that came within a period of their sense
         self.skipped = 0  # real time: ticks without senses, the world being a period late
+        self.heard: dict[int, tuple[int, ...]] = {}  # lockstep: whom each member waits for
+        self.readings: dict = {}  # lockstep: each member's reading of this tick
+        self.unresponsive: set[int] = set()  # lockstep: tokens up, but no command for long
+        self.side = config.runtime.cell_side(config.control.interaction_range)
 
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
-        self.bus.subscribe(f"zf/{self.fleet}/robot/*/cmd", self.inbox.sample)
+        self.bus.subscribe(keys.commands(self.fleet), self.inbox.sample)
         self.bus.subscribe(keys.control_key(self.fleet, "impair"), self.inbox.sample)
         self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
         for rid in self.config.ids:
@@ -131,7 +138,9 @@ class WorldNode:
         if rid not in self.config.ids:
             self.rejected.add("unknown_robot")
             return
-        if alive and rid not in self.alive:
+        if not alive:
+            self.unresponsive.discard(rid)
+        if alive and rid not in self.alive and rid not in self.unresponsive:
             self.alive.add(rid)
             self.last_command_at[rid] = time.monotonic()
             say("world", f"robot {rid} joined")
@@ -181,14 +190,48 @@ class WorldNode:
         self.bus.put(keys.world_key(self.fleet, "truth"), truth.encode())
 
     def sense_messages(self, members: tuple[int, ...]) -> dict[int, bytes]:
-        """Lockstep: every member's sense of this tick."""
+        """Lockstep: every member's sense of this tick, each listing the members whose
+        states it must wait for: those publishing in a cell of its window (the world
+        knows every sensed pose, and so every robot's cell)."""
         readings = self.world.sense()
-        return {rid: self.sense_payload(rid, readings[self.world.index(rid)], members)
+        offset = self.config.control.offset
+        cell = {rid: pose_cell(readings[self.world.index(rid)].pose, offset, self.side)
+                for rid in members}
+        in_cell: dict = {}
+        for rid in members:
+            in_cell.setdefault(cell[rid], []).append(rid)
+        self.heard = {rid: tuple(sorted(j for c in window(cell[rid]) for j in in_cell.get(c, ())))
+                      for rid in members}
+        self.readings = {rid: readings[self.world.index(rid)] for rid in members}
+        return {rid: self.sense_payload(rid, self.readings[rid], self.heard[rid])
                 for rid in members}
 
     def sense_payload(self, rid: int, reading, members: tuple[int, ...]) -> bytes:
         return Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
                      reading.obstacles, self.clock, members).encode()
+
+    def resend_senses(self, members: tuple[int, ...]) -> None:
+        """Lockstep, a command late: every member's sense again, whom to wait for cut to
+        the robots still alive; a robot that has its sense re-sends its state (someone
+        may have missed it) and its command."""
+        for rid in members:
+            if rid in self.alive:
+                heard = tuple(j for j in self.heard[rid] if j in self.alive)
+                self.bus.put(keys.robot_key(self.fleet, rid, "sense"),
+                             self.sense_payload(rid, self.readings[rid], heard))
+
+    def drop_unresponsive(self, waiting: list[int]) -> None:
+        """Lockstep: members whose token is up but who sent no command for
+        runtime.lockstep_timeout are left out of the run (until their token goes and
+        comes back), so that a token without a robot behind it cannot stall the fleet."""
+        limit = self.config.runtime.lockstep_timeout
+        for rid in waiting:
+            self.alive.discard(rid)
+            self.unresponsive.add(rid)
+            self.world.inputs[self.world.index(rid)] = 0.0
+            say("world", f"robot {rid} sent no command for tick {self.tick} in {limit:g} s: "
+                         f"left out of the run")
+            self.publish_event("unresponsive", rid, tick=self.tick, waited=limit)
 
     def advance(self, duration: float, steps: int) -> None:
         path = self.world.advance(duration, steps)
@@ -244,13 +287,17 @@ class WorldNode:
                 self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
             self.publish_truth()  # after the senses: only the log and the launcher wait on it
             resend = Deadline(RESEND_AFTER)
+            give_up = Deadline(self.config.runtime.lockstep_timeout)
             while not self.stop.is_set():
                 waiting = self.waiting_for(members)
                 if not waiting:
                     break
+                if give_up.passed():
+                    self.drop_unresponsive(waiting)
+                    self.resend_senses(members)
+                    continue
                 if resend.passed():
-                    for rid in waiting:
-                        self.bus.put(keys.robot_key(self.fleet, rid, "sense"), senses[rid])
+                    self.resend_senses(members)
                     resend = Deadline(RESEND_AFTER)
                 self.drain(resend, lambda m=members: not self.waiting_for(m))
             if self.stop.is_set():
@@ -274,12 +321,18 @@ class WorldNode:
         return bool(self.alive)
 
     def sense_phases(self) -> dict[int, float]:
-        """Real time: when in each control period [s] each robot is sensed. Staggered, robot
-        k of n at k/n of the period, so that the fleet's work spreads over the period as on
-        robots with their own sensor clocks; "together": all at the start of the tick."""
+        """Real time: when in each control period [s] each robot is sensed. "groups" (the
+        default): robot k of n in group k mod G, at that group's G-th of the period, so
+        that a group's senses and states travel together (Zenoh batches them) while the
+        fleet's work still spreads over the period; "staggered": robot k at k/n of the
+        period (every message alone); "together": all at the start of the tick."""
         ids = sorted(self.config.ids)
-        if self.config.runtime.sense_phase == "together":
+        runtime = self.config.runtime
+        if runtime.sense_phase == "together":
             return {rid: 0.0 for rid in ids}
+        if runtime.sense_phase == "groups":
+            groups = min(runtime.phase_groups, len(ids))
+            return {rid: (k % groups) * self.dt / groups for k, rid in enumerate(ids)}
         return {rid: k * self.dt / len(ids) for k, rid in enumerate(ids)}
 
     def run_realtime(self) -> bool:

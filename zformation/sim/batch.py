@@ -1,7 +1,8 @@
 """Batch simulation: the world and every robot in one process, faster than real time.
 
-Per control tick k (t = k Δt): log the truth, sense, every robot shares its state, every
-robot computes its command from its own sense and the states of tick k (law 18 or 20),
+Per control tick k (t = k Δt): log the truth, sense, every robot shares its state in its
+cell, every robot computes its command from its own sense and the states of tick k that it
+hears (its cell window, as a robot process; law 18 or 20),
 then the world integrates Δt under the held commands. The fleet's laws are evaluated in
 one vectorised ``control_update``: the same function a robot process calls on its local
 view through ``RobotController`` (``local=True`` runs those controllers instead).
@@ -20,6 +21,7 @@ from zformation.control.laws import control_update, neighbour_edges, obstacle_pu
 from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
+from zformation.net.cells import Cell, hears, pose_cell
 from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
 from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
@@ -65,13 +67,16 @@ class _Fleet:
 
 
 def _robot_step(ctl: RobotController, receiver: Receiver, sense, states: list[State],
-                payloads: list[bytes], t: float) -> np.ndarray:
-    """One robot's tick as its process does it: offer what arrived, deliver, command."""
+                payloads: list[bytes], cells: list[Cell], own: Cell, t: float) -> np.ndarray:
+    """One robot's tick as its process does it: offer what it hears (the states published
+    in its cell window), deliver, command."""
+    heard = {state.id for state, cell in zip(states, cells, strict=True)
+             if state.id != ctl.id and hears(own, cell)}
     for state, payload in zip(states, payloads, strict=True):
-        if state.id != ctl.id:
+        if state.id in heard:
             receiver.offer(state, payload, t, sense.pose[:2])
     receiver.deliver(t)
-    return ctl.step(sense.pose, sense.obstacles, receiver.views(t, None), t)
+    return ctl.step(sense.pose, sense.obstacles, receiver.views(t, heard), t)
 
 
 def run_batch(config: Config, out: str | Path, local: bool = False,
@@ -83,7 +88,7 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
     dt = 1.0 / config.control.rate
     ids = config.ids
     truth_key = keys.world_key(fleet_name, "truth")
-    state_keys = [keys.robot_key(fleet_name, i, "state") for i in ids]
+    side = config.runtime.cell_side(config.control.interaction_range)
     events_key = keys.world_key(fleet_name, "events")
     # per-robot path when robots see different things (noise, links) or when asked
     per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
@@ -107,12 +112,14 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
                                    else fleet.velocity[n]).tolist()), t)
                       for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
             payloads = [state.encode() for state in states]
-            for key, payload in zip(state_keys, payloads, strict=True):
-                log.write(key, t_ns, payload)
+            cells = [pose_cell(s.pose, config.control.offset, side) for s in states]
+            for rid, cell, payload in zip(ids, cells, payloads, strict=True):
+                log.write(keys.state_key(fleet_name, rid, cell), t_ns, payload)
             if per_robot:
                 world.inputs = np.array([
-                    _robot_step(ctl, receiver, s, states, payloads, t)
-                    for ctl, receiver, s in zip(controllers, receivers, senses, strict=True)])
+                    _robot_step(ctl, receiver, s, states, payloads, cells, own, t)
+                    for ctl, receiver, s, own in zip(controllers, receivers, senses, cells,
+                                                     strict=True)])
                 for key, receiver in zip(links_keys, receivers, strict=True):
                     if report_due(k, receiver.id, report_every):
                         log.write(key, t_ns, LinkReport(receiver.id, t,

@@ -1,0 +1,225 @@
+"""The robot as a pure state machine (no Zenoh): both clocks' rules, in-process and fast."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleet import FIG5
+from zformation.config import load_config
+from zformation.control.robot import NeighbourView, RobotController
+from zformation.net import cells, keys
+from zformation.net.messages import Command, Event, LinkReport, Sense, State
+from zformation.nodes.robot_core import RESEND_AFTER, RobotCore
+
+CONFIG = load_config(FIG5)
+SIDE = CONFIG.runtime.cell_side(CONFIG.control.interaction_range)
+OFFSET = CONFIG.control.offset
+
+
+class FakeClock:
+    """The time a test sets: monotonic and wall seconds."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def wall(self) -> float:
+        return 1e9 + self.now
+
+
+def pose_of(rid: int) -> tuple[float, float, float]:
+    return next(r.pose for r in CONFIG.robots if r.id == rid)
+
+
+def sense(rid: int, tick: int, clock: str = "lockstep", members=(0, 1, 2, 3), pose=None):
+    return Sense(rid, tick, tick / CONFIG.control.rate, pose or pose_of(rid), (), clock,
+                 tuple(members) if clock == "lockstep" else ()).encode()
+
+
+def state(rid: int, tick: int, pose=None, stamp: float = 0.0) -> tuple[bytes, cells.Cell]:
+    pose = pose or pose_of(rid if rid in CONFIG.ids else 0)
+    payload = State(rid, tick, tick / CONFIG.control.rate, tick + 1, pose, (), (0.0, 0.0),
+                    stamp).encode()
+    return payload, cells.pose_cell(pose, OFFSET, SIDE)
+
+
+def core_of(rid: int = 0, clock: FakeClock | None = None) -> RobotCore:
+    core = RobotCore(CONFIG, rid, clock or FakeClock())
+    core.on_world(True)
+    return core
+
+
+def leaves(outs) -> list[str]:
+    return [o.leaf for o in outs]
+
+
+# -- cells ------------------------------------------------------------------------------------
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.floats(0, 2 * math.pi),
+       st.floats(0, 2 * math.pi), st.floats(0, 0.999), st.floats(1.0, 20.0))
+def test_a_window_hears_every_robot_within_c(x, y, heading, theta, frac, side):
+    """‖p_j − p_i‖ < c ≤ s puts j's cell in i's 3 × 3 window (eq. 1 is always heard)."""
+    c = side  # the smallest side allowed
+    xj, yj = x + frac * c * math.cos(heading), y + frac * c * math.sin(heading)
+    assert cells.hears(cells.cell_of(x, y, side), cells.cell_of(xj, yj, side))
+    assert cells.cell_of(xj, yj, side) in cells.window(cells.cell_of(x, y, side))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-100, 100), st.floats(-100, 100), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5))
+def test_subscription_covers_next_ticks_window(x, y, dx, dy):
+    """A move shorter than the margin stays inside the cells already subscribed."""
+    now = cells.subscription(x, y, 5.0, 0.5)
+    assert cells.window(cells.cell_of(x + dx, y + dy, 5.0)) <= now
+
+
+def test_state_keys_carry_the_cell_and_parse_back():
+    key = keys.state_key("f", 3, (-2, 7))
+    assert key == "zf/f/robot/3/state/-2/7"
+    assert keys.parse_robot_key(key) == (3, "state")
+    assert keys.parse_state_cell(key) == (-2, 7)
+    assert keys.parse_state_cell("zf/f/robot/3/cmd") is None
+    assert keys.parse_alive("zf/f/alive/robot/12") == ("robot", 12)
+    assert keys.parse_alive("zf/f/alive/world") == ("world", None)
+    assert keys.parse_alive("zf/f/alive/robot/x") is None
+
+
+# -- lockstep ---------------------------------------------------------------------------------
+def test_lockstep_waits_for_every_member_the_world_lists_even_without_their_tokens():
+    """The world's member list is the only truth: a robot that has seen no token of its
+    neighbours (the order a flood of messages once produced) still waits for them."""
+    core = core_of(0)
+    outs = core.on_sense(sense(0, 0))
+    assert leaves(outs) == ["state"]  # no command yet: states of 1, 2, 3 missing
+    for rid in (1, 2):
+        assert core.on_state(*state(rid, 0)) == []
+    outs = core.on_state(*state(3, 0))
+    assert leaves(outs) == ["cmd"]
+    cmd = Command.decode(outs[0].payload)
+    ref = RobotController(0, CONFIG)
+    views = [NeighbourView(j, pose_of(j), ()) for j in (1, 2, 3)]
+    expected = ref.step(np.array(pose_of(0)), (), views, 0.0)
+    assert cmd.tick == 0 and np.allclose(cmd.cmd, expected, atol=1e-12)
+
+
+def test_lockstep_uses_only_this_ticks_members_and_states_of_its_window():
+    core = core_of(0)
+    far = (pose_of(1)[0] + 3 * SIDE, pose_of(1)[1], 0.0)
+    core.on_sense(sense(0, 0, members=(0, 2)))
+    core.on_state(*state(1, 0, pose=far))  # not a member, and out of the window
+    outs = core.on_state(*state(2, 0))
+    assert leaves(outs) == ["cmd"]
+    assert sorted(core.receiver.latest) == [2]
+
+
+def test_lockstep_keeps_early_states_for_their_tick():
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0, 1)))
+    core.on_state(*state(1, 1))  # tick 1 before our tick-0 command
+    assert "cmd" in leaves(core.on_state(*state(1, 0)))
+    outs = core.on_sense(sense(0, 1, members=(0, 1)))
+    assert leaves(outs) == ["state", "cmd"]  # the early state was already there
+
+
+def test_lockstep_rejects_what_a_world_cannot_send():
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0,)))
+    assert core.cmd_sent_for == 0
+    core.on_sense(sense(0, 5))
+    core.on_sense(sense(1, 1))
+    core.on_state(*state(1, 9))
+    core.on_state(state(1, 0)[0], (9, 9))  # published in a cell its pose is not in
+    core.on_state(*state(7, 0))
+    core.on_state(b"\x93garbage", (0, 0))
+    core.on_state(*state(1, 0), sender=2)  # robot 1's state on robot 2's key
+    assert core.rejected.to_dict() == {"future_tick": 2, "id_mismatch": 2, "wrong_cell": 1,
+                                       "unknown_robot": 1, "undecodable": 1}
+
+
+def test_lockstep_repeated_sense_resends_state_and_command_with_new_members():
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0, 1)))
+    assert core.cmd_sent_for is None
+    outs = core.on_sense(sense(0, 0, members=(0,)))  # robot 1 gone: the world says so
+    assert leaves(outs) == ["state", "cmd"]
+    assert leaves(core.on_sense(sense(0, 0, members=(0,)))) == ["state", "cmd"]
+
+
+def test_lockstep_resends_its_state_while_it_waits():
+    clock = FakeClock()
+    core = core_of(0, clock)
+    core.on_sense(sense(0, 0))
+    assert core.on_timer() == []
+    clock.now += RESEND_AFTER + 1e-3
+    assert leaves(core.on_timer()) == ["state"]
+    assert core.on_timer() == []
+
+
+def test_state_cell_follows_the_offset_point_and_subscription_its_window():
+    core = core_of(0)
+    pose = (12.3, -4.1, 0.5)
+    outs = core.on_sense(sense(0, 0, members=(0,), pose=pose))
+    assert outs[0].cell == cells.pose_cell(pose, OFFSET, SIDE)
+    assert cells.window(outs[0].cell) <= core.cells
+
+
+def test_end_event_sends_a_final_link_report():
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0,)))
+    core.on_state(b"junk", (0, 0))
+    outs = core.on_event(Event(0.05, "end").encode())
+    assert core.done and leaves(outs) == ["links"]
+    assert LinkReport.decode(outs[0].payload).rejected == {"undecodable": 1}
+
+
+# -- real time --------------------------------------------------------------------------------
+def test_realtime_commands_at_once_with_what_came_and_forgets_a_robot_that_left():
+    clock = FakeClock()
+    core = core_of(0, clock)
+    core.on_sense(sense(0, 0, "realtime"))
+    assert core.coalesce  # perfect links: states may wait in rings
+    core.on_states([(*state(1, 0, stamp=clock.wall()), 1), (*state(2, 0, stamp=clock.wall()), 2)])
+    clock.now += 0.05
+    outs = core.on_sense(sense(0, 1, "realtime"))
+    assert leaves(outs) == ["state", "cmd"]
+    assert sorted(core.receiver.latest) == [1, 2]
+    core.on_peer(2, False)
+    assert sorted(core.receiver.latest) == [1]
+
+
+def test_realtime_rejects_old_and_far_future_senses():
+    clock = FakeClock()
+    core = core_of(0, clock)
+    core.on_sense(sense(0, 10, "realtime"))
+    core.on_sense(sense(0, 9, "realtime"))
+    core.on_sense(sense(0, 40, "realtime"))
+    assert core.rejected.to_dict() == {"old_tick": 1, "future_tick": 1}
+    clock.now += 1.0  # 20 periods later: tick 30 is due
+    assert "cmd" in leaves(core.on_sense(sense(0, 30, "realtime")))
+
+
+def test_realtime_says_when_the_world_goes_silent_and_comes_back():
+    clock, lines = FakeClock(), []
+    core = RobotCore(CONFIG, 0, clock, log=lines.append)
+    core.on_world(True)
+    core.on_sense(sense(0, 0, "realtime"))
+    clock.now += CONFIG.runtime.world_timeout + 0.1
+    core.on_timer()
+    clock.now += 0.05
+    core.on_sense(sense(0, 23, "realtime"))
+    core.on_timer()
+    assert lines[1:] == [f"no sense from the world for {CONFIG.runtime.world_timeout:g} s",
+                         "senses from the world again"]
+
+
+@pytest.mark.parametrize("clock_kind", ["lockstep", "realtime"])
+def test_no_command_without_a_world(clock_kind):
+    core = RobotCore(CONFIG, 0, FakeClock())
+    assert leaves(core.on_sense(sense(0, 0, clock_kind, members=(0,)))) == ["state"]
