@@ -134,6 +134,34 @@ def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
     return _save(fig, out)
 
 
+def plot_runtime(rows: list[dict], out: str | Path, title: str) -> Path:
+    """Real-time runs of `bench/bench_runtime.py`: robots against robot CPU per control
+    tick, sense → command p99 and missed periods, one line per code (current, baseline)."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    panels = (("robot CPU per control tick [ms]", lambda r: r["robot_cpu_ms_per_tick"]),
+              ("sense → command p99 [ms]",
+               lambda r: 1e3 * r["latency"]["p99"] if r.get("latency") else None),
+              ("missed control periods [%]",
+               lambda r: (100.0 * r["missed_periods"] / r["commands_expected"]
+                          if r.get("commands_expected") else None)))
+    realtime = [r for r in rows if r["clock"] == "realtime"]
+    for ax, (label, value) in zip(axes, panels, strict=True):
+        for code, style in (("current", "o-"), ("baseline", "s--")):
+            sel = sorted((r for r in realtime if r.get("code", "current") == code),
+                         key=lambda r: r["robots"])
+            points = [(r["robots"], value(r)) for r in sel if value(r) is not None]
+            if points:
+                ax.plot(*zip(*points, strict=True), style, label=code, lw=1.5)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("robot processes (real time, 20 Hz)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
 def _save(fig, out: str | Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -174,9 +174,29 @@ class State:
         if zlib.crc32(data[:-len(CRC_TAIL) - 4]) != int.from_bytes(data[-4:], "big"):
             raise MessageError("bad_crc")
         o = unpack(data)
+        fast = _plain_state(o)
+        if fast is not None:
+            return fast
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
                    _vector(o.get("pose"), 3, "pose"), _obstacles(o),
                    _vector(o.get("velocity"), 2, "velocity"), _number(o, "stamp"))
+
+
+def _plain_state(o: dict) -> State | None:
+    """A state as every robot sends it (floats where floats go, no obstacle), checked in a
+    few operations; None sends anything else through the full validation, which says why
+    it is rejected or accepts it all the same."""
+    pose, velocity = o.get("pose"), o.get("velocity")
+    rid, tick, seq, t, stamp = o.get("id"), o.get("tick"), o.get("seq"), o.get("t"), o.get("stamp")
+    if (type(pose) is not list or len(pose) != 3 or type(velocity) is not list
+            or len(velocity) != 2 or o.get("obstacles") != []
+            or type(rid) is not int or type(tick) is not int or type(seq) is not int
+            or rid < 0 or tick < 0 or seq < 0):
+        return None
+    floats = (t, stamp, *pose, *velocity)
+    if not all(type(x) is float and math.isfinite(x) for x in floats):
+        return None
+    return State(rid, tick, t, seq, tuple(pose), (), tuple(velocity), stamp)
 
 
 @dataclass(frozen=True)

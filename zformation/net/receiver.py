@@ -88,6 +88,11 @@ class Receiver:
         link = self.links.get(state.id)
         if link is None:
             return
+        if self.perfect:  # delivered as it came: no queue to go through
+            link.received += 1
+            self.delays[state.id].add(0.0)
+            self._take(state)
+            return
         distance = math.dist(state.pose[:2], own_xy)
         for deliver_at, data in link.offer(payload, now, distance):
             self.delays[state.id].add(deliver_at - now)
@@ -106,9 +111,13 @@ class Receiver:
                 if state.id != sender:
                     self.rejected[sender] += 1
                     continue
-            previous = self.latest.get(sender)
-            if previous is None or state.tick >= previous.tick:
-                self.latest[sender] = state
+            self._take(state)
+
+    def _take(self, state: State) -> None:
+        """Keep `state` as its sender's latest unless a newer tick came already."""
+        previous = self.latest.get(state.id)
+        if previous is None or state.tick >= previous.tick:
+            self.latest[state.id] = state
 
     def next_due(self) -> float | None:
         return self.queue.next_due()

@@ -132,6 +132,8 @@ class RobotCore:
                  ) -> list[Out]:
         """A state that came on the subscription of `cell`, from the key of `sender`."""
         self.delivered += 1
+        if self.realtime and self.cell is not None and not cells.hears(self.cell, cell):
+            return []  # a cell we listen to ahead of need: not decoded
         try:
             state = State.decode(payload)
         except MessageError as exc:
@@ -371,8 +373,6 @@ class RealTime:
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell) -> bool:
         core = self.core
-        if core.cell is not None and not cells.hears(core.cell, cell):
-            return False
         own = np.array(core.sense.pose[:2]) if core.sense is not None else np.zeros(2)
         core.receiver.offer(state, payload, core.clock.monotonic(), own)
         return False  # real time commands at the sense, not at a state

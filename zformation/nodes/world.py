@@ -37,6 +37,7 @@ from zformation.sim.world import World
 
 RESEND_AFTER = 0.25  # s without a command in lockstep before the sense is sent again
 END_GRACE = 0.3  # s between the "end" event and closing the session
+SHARING_WINDOW = 0.5  # s of listening to the states before leaving a silent member out
 
 
 class WorldNode:
@@ -65,7 +66,8 @@ class WorldNode:
         self.skipped = 0  # real time: ticks without senses, the world being a period late
         self.heard: dict[int, tuple[int, ...]] = {}  # lockstep: whom each member waits for
         self.readings: dict = {}  # lockstep: each member's reading of this tick
-        self.unresponsive: set[int] = set()  # lockstep: tokens up, but no command for long
+        self.unresponsive: set[int] = set()
+        self.commanded: set[int] = set()  # lockstep: robots that sent a command of a tick
         self.side = config.runtime.cell_side(config.control.interaction_range)
 
     # -- wiring ---------------------------------------------------------------------------
@@ -106,10 +108,13 @@ class WorldNode:
         elif cmd.id not in self.alive:
             self.rejected.add("not_alive")
         elif self.clock == "lockstep":
+            if cmd.tick == self.tick - 1:
+                return  # a re-send of the tick just done (its sense came again)
             if cmd.tick != self.tick:
                 self.rejected.add("wrong_tick")
             else:
                 self.commands[cmd.id] = cmd
+                self.commanded.add(cmd.id)
         else:
             self._apply(cmd)
 
@@ -221,17 +226,33 @@ class WorldNode:
                              self.sense_payload(rid, self.readings[rid], heard))
 
     def drop_unresponsive(self, waiting: list[int]) -> None:
-        """Lockstep: members whose token is up but who sent no command for
-        runtime.lockstep_timeout are left out of the run (until their token goes and
-        comes back), so that a token without a robot behind it cannot stall the fleet."""
+        """Lockstep: members whose token is up but who never sent a command, and share no
+        state, for runtime.lockstep_timeout are left out of the run (until their token goes
+        and comes back), so that a token without a robot behind it cannot stall the fleet.
+        Robots waiting for a neighbour re-send their state every 0.1 s: the world listens
+        to the states for a moment to tell them from the silent ones. A robot that has
+        commanded before and is slow now (or paused) is waited for: lockstep is exact."""
         limit = self.config.runtime.lockstep_timeout
-        for rid in waiting:
+        never = [rid for rid in waiting if rid not in self.commanded]
+        sharing = self.robots_sharing(SHARING_WINDOW) if never else set()
+        for rid in never:
+            if rid in sharing:
+                continue
             self.alive.discard(rid)
             self.unresponsive.add(rid)
             self.world.inputs[self.world.index(rid)] = 0.0
             say("world", f"robot {rid} sent no command for tick {self.tick} in {limit:g} s: "
                          f"left out of the run")
             self.publish_event("unresponsive", rid, tick=self.tick, waited=limit)
+
+    def robots_sharing(self, seconds: float) -> set[int]:
+        """Ids of the robots whose states come within `seconds` (any cell)."""
+        ring = self.bus.subscribe_ring(keys.all_states(self.fleet), 4 * len(self.config.ids))
+        self.drain(Deadline(seconds))
+        ids = {parsed[0] for key, _ in ring.drain()
+               if (parsed := keys.parse_robot_key(key)) is not None}
+        self.bus.undeclare(ring)
+        return ids
 
     def advance(self, duration: float, steps: int) -> None:
         path = self.world.advance(duration, steps)
@@ -295,6 +316,7 @@ class WorldNode:
                 if give_up.passed():
                     self.drop_unresponsive(waiting)
                     self.resend_senses(members)
+                    give_up = Deadline(self.config.runtime.lockstep_timeout)
                     continue
                 if resend.passed():
                     self.resend_senses(members)
