@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from fleet import FIG5
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fleet import FIG5
 from zformation.config import load_config
 from zformation.control.robot import NeighbourView, RobotController
 from zformation.net import cells, keys

@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("peer", "client"), default="client")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
 
-    p = sub.add_parser("router", help="a Zenoh router: the hub `launch` starts, or of a deployment across machines")
+    p = sub.add_parser("router", help="a Zenoh router: the hub that `launch` starts, or "
+                                      "that of a deployment across machines")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
     return parser

@@ -142,13 +142,13 @@ class RobotCore:
         if sender is not None and sender != state.id:
             self.rejected.add("id_mismatch")
             return []
+        if self.cell_of_pose(state.pose) != cell:
+            self.rejected.add("wrong_cell")
+            return []
         if state.id == self.id:
             return []  # our own, looped back
         if state.id not in self.members_known:
             self.rejected.add("unknown_robot")
-            return []
-        if self.cell_of_pose(state.pose) != cell:
-            self.rejected.add("wrong_cell")
             return []
         if self.policy is None:
             self.policy = Lockstep(self)  # before our first sense: keep it for its tick

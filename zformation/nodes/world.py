@@ -72,9 +72,12 @@ class WorldNode:
 
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
-        self.bus.subscribe(keys.commands(self.fleet), self.inbox.sample)
-        self.bus.subscribe(keys.control_key(self.fleet, "impair"), self.inbox.sample)
-        self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
+        sink = self.inbox.sink
+        self.bus.subscribe(keys.commands(self.fleet), sink(self._command))
+        self.bus.subscribe(keys.control_key(self.fleet, "impair"),
+                           sink(lambda item: self._impair(item.payload)))
+        self.bus.watch_liveliness(keys.all_alive(self.fleet),
+                                  self.inbox.liveliness_sink(self._liveliness))
         for rid in self.config.ids:
             self.bus.publisher(keys.robot_key(self.fleet, rid, "sense"))
         for leaf in ("truth", "obstacles", "events"):
@@ -90,13 +93,7 @@ class WorldNode:
             return
         self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
 
-    def handle(self, item: Item) -> None:
-        if item.alive is not None:
-            self._liveliness(item.key, item.alive)
-            return
-        if item.key == keys.control_key(self.fleet, "impair"):
-            self._impair(item.payload)
-            return
+    def _command(self, item: Item) -> None:
         parsed = keys.parse_robot_key(item.key)
         try:
             cmd = Command.decode(item.payload)
@@ -132,14 +129,14 @@ class WorldNode:
         say("world", f"links {impair.links or 'all'} changed: {impair.change}")
         self.publish_event("impair", None, links=impair.links, change=impair.change)
 
-    def _liveliness(self, key: str, alive: bool) -> None:
-        parts = key.split("/")
-        if parts[3:4] == ["recorder"]:
+    def _liveliness(self, item: Item) -> None:
+        parsed, alive = keys.parse_alive(item.key), bool(item.alive)
+        if parsed is not None and parsed[0] == "recorder":
             self.recorder_alive = alive
             return
-        if parts[3:4] != ["robot"] or len(parts) != 5 or not parts[4].isdigit():
+        if parsed is None or parsed[0] != "robot" or parsed[1] is None:
             return
-        rid = int(parts[4])
+        rid = parsed[1]
         if rid not in self.config.ids:
             self.rejected.add("unknown_robot")
             return
@@ -173,7 +170,7 @@ class WorldNode:
             item = self.inbox.get(until.left()) if not until.passed() else self.inbox.get_nowait()
             if item is None:
                 return
-            self.handle(item)
+            item.handler(item)
 
     # -- the run --------------------------------------------------------------------------
     def wait_for_fleet(self) -> bool:
