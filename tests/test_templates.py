@@ -19,7 +19,6 @@ from scipy.optimize import brentq
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config
-from zformation.control.formation import desired_distances
 from zformation.control.unicycle import offset_point
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
@@ -57,7 +56,7 @@ def pair_errors(config, log) -> np.ndarray:
     h = final_offset_points(config, log)
     dist = np.linalg.norm(h[:, None] - h[None], axis=-1)
     iu = np.triu_indices(len(h), 1)
-    return np.abs(dist - desired_distances(config))[iu]
+    return np.abs(dist - config.desired_distances())[iu]
 
 
 def saturation_shift(config, h: np.ndarray) -> np.ndarray:

@@ -1,24 +1,51 @@
 """Scenario configuration: TOML parsed and validated once into frozen dataclasses.
 
-Every key is named in the README. An unknown key, a wrong type or an out-of-range value
-raises ``ConfigError`` naming the key; ``load_config`` adds the file. Defaults are the
-paper's Table I (SPEC §5).
+Every key is named in the README, whose configuration table states the same defaults as
+the code (``tests/test_readme.py`` checks it). An unknown key, a wrong type or an
+out-of-range value raises ``ConfigError`` naming the key; ``load_config`` adds the file.
+Defaults are the paper's Table I (SPEC §5).
+
+One style for every section, with each default written once, in the dataclass:
+
+* a frozen dataclass whose field defaults *are* the defaults (no default: required);
+* a parser table ``{key: parser}`` with exactly the dataclass's fields, each parser a
+  ``(value, dotted_key) -> value`` function that raises ``ConfigError(dotted_key, …)``
+  (``number``, ``integer``, ``string``, ``vector``, ``vectors``, ``endpoints`` below, or
+  the unit parsers of ``net/units.py``);
+* ``parse_section(Cls, raw, "name", TABLE)`` builds ``Cls(**parsed)`` from the keys that
+  are present, so absent keys take the dataclass defaults, as ``net/links.py`` does; the
+  section's ``_name`` function then checks what involves several keys.
+
+To add a section ``[viewer]``: write ``ViewerConfig`` and ``_VIEWER``, return
+``parse_section(ViewerConfig, raw, "viewer", _VIEWER)`` from ``_viewer``, add it to
+``SECTIONS``, ``Config``, ``parse_config`` and ``Config.to_dict``, and give it a row in the
+README's table (the test fails until the row states the defaults).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tomllib
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+from zformation.control.formation import (
+    SHAPES,
+    FormationConfig,
+    desired_distances,
+    desired_sigma_distances,
+    validate_template,
+)
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
 from zformation.control.laws import AVOIDANCE_LAWS, LawParams
 from zformation.errors import ConfigError
+from zformation.net.endpoints import check_endpoint
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
@@ -48,7 +75,7 @@ class ControlConfig:
     c1_gamma: float = 0.25
     d: float = 2.0
     d_obstacle: float = 1.5
-    interaction_range: float = 5.0
+    interaction_range: float = DEFAULT_RANGE[avoidance]  # absent in a file: the law's c
     offset: float = 0.2
     saturation: tuple[float, float] = (-0.3, 0.3)
     goal: tuple[float, float] = (8.0, -3.0)
@@ -95,6 +122,17 @@ class RobotConfig:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """``[fleet]``: a generated start layout instead of ``[[robots]]``."""
+
+    count: int
+    layout: str = "grid"
+    spacing: float = 2.0
+    origin: tuple[float, float] = (0.0, 0.0)
+    heading: float = 0.0
+
+
+@dataclass(frozen=True)
 class NetworkConfig:
     mode: str = "peer"
     listen: tuple[str, ...] = ()
@@ -114,13 +152,6 @@ class RuntimeConfig:
 
 
 @dataclass(frozen=True)
-class FormationConfig:
-    shape: str | None = None
-    spacing: float = 2.0
-    offsets: tuple[tuple[float, float], ...] = ()
-
-
-@dataclass(frozen=True)
 class Config:
     scenario: ScenarioConfig
     control: ControlConfig
@@ -129,7 +160,7 @@ class Config:
     obstacles: tuple[Obstacle, ...]
     network: NetworkConfig = field(default_factory=NetworkConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-    links: LinksConfig = field(default_factory=lambda: parse_links(None))
+    links: LinksConfig = field(default_factory=LinksConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
 
     @property
@@ -146,6 +177,15 @@ class Config:
         """World physics steps per control tick."""
         return int(round(self.world.rate / self.control.rate))
 
+    def desired_distances(self) -> np.ndarray:
+        """d*_ij (N, N) in ascending id order (control/formation.py)."""
+        return desired_distances(self.formation, len(self.robots), self.control.d)
+
+    def desired_sigma_distances(self) -> np.ndarray | None:
+        """‖d_ij‖_σ (N, N) of a template, None without one (control/formation.py)."""
+        return desired_sigma_distances(self.formation, len(self.robots), self.control.d,
+                                       self.control.epsilon)
+
     def to_dict(self) -> dict:
         """The resolved config as a TOML-shaped dict (fleet expanded into robots)."""
         out: dict[str, Any] = {
@@ -158,7 +198,7 @@ class Config:
             "runtime": asdict(self.runtime),
             "links": _links_to_dict(self.links),
         }
-        if self.formation.shape is not None or self.formation.offsets:
+        if self.formation.is_template:
             out["formation"] = _drop_none(asdict(self.formation))
         return json.loads(json.dumps(out))
 
@@ -178,83 +218,10 @@ def _links_to_dict(links: LinksConfig) -> dict:
     return out
 
 
-class _Table:
-    """Reads one TOML table, checking types and ranges; ``done`` rejects unknown keys."""
+# --- parsers: (raw value, dotted key) -> value, or ConfigError naming the key ---------------
 
-    def __init__(self, raw: Any, name: str):
-        if not isinstance(raw, dict):
-            raise ConfigError(name, f"must be a table, got {type(raw).__name__}")
-        self.raw, self.name, self.used = raw, name, set()
-
-    def key(self, key: str) -> str:
-        return f"{self.name}.{key}"
-
-    def get(self, key: str, default: Any) -> Any:
-        self.used.add(key)
-        return self.raw.get(key, default)
-
-    def number(self, key: str, default: float | None, *, low: float | None = None,
-               high: float | None = None, low_open: bool = False, high_open: bool = False,
-               required: bool = False) -> float | None:
-        if required and key not in self.raw:
-            raise ConfigError(self.key(key), "is required")
-        value = self.get(key, default)
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(self.key(key), f"must be a number, got {_show(value)}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(self.key(key), f"must be finite, got {value}")
-        if low is not None and (value <= low if low_open else value < low):
-            raise ConfigError(self.key(key), f"must be {'>' if low_open else '≥'} {low}, "
-                                             f"got {value:g}")
-        if high is not None and (value >= high if high_open else value > high):
-            raise ConfigError(self.key(key), f"must be {'<' if high_open else '≤'} {high}, "
-                                             f"got {value:g}")
-        return value
-
-    def integer(self, key: str, default: int | None, *, low: int | None = None,
-                required: bool = False) -> int:
-        if required and key not in self.raw:
-            raise ConfigError(self.key(key), "is required")
-        value = self.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(self.key(key), f"must be an integer, got {_show(value)}")
-        if low is not None and value < low:
-            raise ConfigError(self.key(key), f"must be ≥ {low}, got {value}")
-        return value
-
-    def string(self, key: str, default: str | None, choices: tuple[str, ...] | None = None
-               ) -> str | None:
-        value = self.get(key, default)
-        if value is None:
-            return None
-        if not isinstance(value, str):
-            raise ConfigError(self.key(key), f"must be a string, got {_show(value)}")
-        if choices is not None and value not in choices:
-            raise ConfigError(self.key(key), f"must be one of {', '.join(choices)}; "
-                                             f"got {value!r}")
-        return value
-
-    def vector(self, key: str, default: Any, length: int, *, required: bool = False
-               ) -> tuple[float, ...]:
-        if required and key not in self.raw:
-            raise ConfigError(self.key(key), "is required")
-        return _vector(self.get(key, default), length, self.key(key))
-
-    def strings(self, key: str, default: tuple[str, ...]) -> tuple[str, ...]:
-        value = self.get(key, default)
-        if isinstance(value, str):
-            value = [value]
-        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(self.key(key), f"must be a list of strings, got {_show(value)}")
-        return tuple(value)
-
-    def done(self) -> None:
-        unknown = sorted(set(self.raw) - self.used)
-        if unknown:
-            raise ConfigError(self.key(unknown[0]), "unknown key")
+Parser = Callable[[Any, str], Any]
+T = TypeVar("T")
 
 
 def _show(value: Any) -> str:
@@ -262,127 +229,271 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def _vector(value: Any, length: int, key: str) -> tuple[float, ...]:
-    if (not isinstance(value, list | tuple) or len(value) != length
-            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
-        raise ConfigError(key, f"must be a list of {length} numbers, got {_show(value)}")
-    if not all(math.isfinite(v) for v in value):
-        raise ConfigError(key, "must be finite")
-    return tuple(float(v) for v in value)
+def number(low: float | None = None, high: float | None = None, *, low_open: bool = False,
+           high_open: bool = False) -> Parser:
+    """A finite number (int or float, never a bool) within the bounds, as a float."""
+
+    def parse(value: Any, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"must be a number, got {_show(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(key, f"must be finite, got {value}")
+        if low is not None and (value <= low if low_open else value < low):
+            raise ConfigError(key, f"must be {'>' if low_open else '≥'} {low}, got {value:g}")
+        if high is not None and (value >= high if high_open else value > high):
+            raise ConfigError(key, f"must be {'<' if high_open else '≤'} {high}, got {value:g}")
+        return value
+
+    return parse
 
 
-def _scenario(raw: dict) -> ScenarioConfig:
-    t = _Table(raw, "scenario")
-    name = t.string("name", "paper")
+POSITIVE = number(0.0, low_open=True)
+NON_NEGATIVE = number(0.0)
+ANY_NUMBER = number()
+
+
+def integer(low: int | None = None) -> Parser:
+    def parse(value: Any, key: str) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"must be an integer, got {_show(value)}")
+        if low is not None and value < low:
+            raise ConfigError(key, f"must be ≥ {low}, got {value}")
+        return value
+
+    return parse
+
+
+def string(choices: tuple[str, ...] | None = None) -> Parser:
+    def parse(value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"must be a string, got {_show(value)}")
+        if choices is not None and value not in choices:
+            raise ConfigError(key, f"must be one of {', '.join(choices)}; got {value!r}")
+        return value
+
+    return parse
+
+
+def vector(length: int) -> Parser:
+    """A list of `length` finite numbers, as a tuple of floats."""
+
+    def parse(value: Any, key: str) -> tuple[float, ...]:
+        if (not isinstance(value, list | tuple) or len(value) != length
+                or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                           for v in value)):
+            raise ConfigError(key, f"must be a list of {length} numbers, got {_show(value)}")
+        if not all(math.isfinite(v) for v in value):
+            raise ConfigError(key, "must be finite")
+        return tuple(float(v) for v in value)
+
+    return parse
+
+
+def vectors(length: int, shape: str, minimum: int = 0) -> Parser:
+    """A list of at least `minimum` vectors (`shape` names one in errors: "[x, y]")."""
+    item = vector(length)
+
+    def parse(value: Any, key: str) -> tuple[tuple[float, ...], ...]:
+        if not isinstance(value, list) or len(value) < minimum:
+            least = f"at least {minimum} " if minimum else ""
+            raise ConfigError(key, f"must be a list of {least}{shape}")
+        return tuple(item(v, f"{key}[{k}]") for k, v in enumerate(value))
+
+    return parse
+
+
+def endpoints(listen: bool) -> Parser:
+    """A Zenoh endpoint or a list of them; port 0 only where `listen`ed on."""
+
+    def parse(value: Any, key: str) -> tuple[str, ...]:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(key, f"must be a list of strings, got {_show(value)}")
+        return tuple(check_endpoint(v, key, listen=listen) for v in value)
+
+    return parse
+
+
+def _required(cls: type, name: str) -> bool:
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+
+
+def parse_section(cls: type[T], raw: Any, name: str, parsers: Mapping[str, Parser]) -> T:
+    """``cls(**parsed)`` from the TOML table `raw`: the keys present go through their
+    parsers (in table order), absent keys take the dataclass defaults, a field without a
+    default is required, and keys the table does not know are errors."""
+    if not isinstance(raw, dict):
+        raise ConfigError(name, f"must be a table, got {type(raw).__name__}")
+    values = {}
+    for key, parse in parsers.items():
+        if key in raw:
+            values[key] = parse(raw[key], f"{name}.{key}")
+        elif _required(cls, key):
+            raise ConfigError(f"{name}.{key}", "is required")
+    unknown = sorted(set(raw) - set(parsers))
+    if unknown:
+        raise ConfigError(f"{name}.{unknown[0]}", "unknown key")
+    return cls(**values)
+
+
+# --- the sections ---------------------------------------------------------------------------
+
+
+def _fleet_name(value: Any, key: str) -> str:
+    name = string()(value, key)
     if not name or any(c in name for c in "/*$?#@ "):
-        raise ConfigError("scenario.name", f"must be a non-empty key chunk without '/', '*', "
-                                           f"'$', '?', '#', '@' or spaces, got {name!r}")
-    out = ScenarioConfig(
-        name=name,
-        duration=t.number("duration", 60.0, low=0.0, low_open=True),
-        seed=t.integer("seed", 0, low=0),
-        settle_time=t.number("settle_time", 10.0, low=0.0))
-    t.done()
-    return out
+        raise ConfigError(key, f"must be a non-empty key chunk without '/', '*', '$', '?', "
+                               f"'#', '@' or spaces, got {name!r}")
+    return name
 
 
-def _control(raw: dict) -> ControlConfig:
-    t = _Table(raw, "control")
-    avoidance = t.string("avoidance", "consensus", AVOIDANCE_LAWS)
-    a = t.number("a", 1.0, low=0.0, low_open=True)
-    b = t.number("b", 1.0, low=0.0, low_open=True)
-    if a > b:
-        raise ConfigError("control.a", f"must be ≤ control.b (0 < a ≤ b), got a={a:g}, b={b:g}")
-    d = t.number("d", 2.0, low=0.0, low_open=True)
-    c = t.number("interaction_range", DEFAULT_RANGE[avoidance], low=0.0, low_open=True)
-    if c <= d:
-        raise ConfigError("control.interaction_range",
-                          f"must be greater than control.d ({d:g}), got {c:g}")
-    saturation = t.vector("saturation", (-0.3, 0.3), 2)
-    if not saturation[0] < saturation[1]:
-        raise ConfigError("control.saturation", f"needs min < max, got {list(saturation)}")
-    waypoints = t.get("waypoints", [])
-    if not isinstance(waypoints, list):
-        raise ConfigError("control.waypoints", "must be a list of [t, x, y]")
-    wp = tuple(_vector(w, 3, f"control.waypoints[{k}]") for k, w in enumerate(waypoints))
-    if any(b_[0] <= a_[0] for a_, b_ in zip(wp, wp[1:], strict=False)):
+_SCENARIO: dict[str, Parser] = {
+    "name": _fleet_name,
+    "duration": POSITIVE,
+    "seed": integer(0),
+    "settle_time": NON_NEGATIVE,
+}
+
+_CONTROL: dict[str, Parser] = {
+    "avoidance": string(AVOIDANCE_LAWS),
+    "rate": POSITIVE,
+    "a": POSITIVE,
+    "b": POSITIVE,
+    "h": number(0.0, 1.0, low_open=True, high_open=True),
+    "epsilon": POSITIVE,
+    "kp": NON_NEGATIVE,
+    "ki": NON_NEGATIVE,
+    "c1_beta": NON_NEGATIVE,
+    "c1_gamma": NON_NEGATIVE,
+    "d": POSITIVE,
+    "d_obstacle": POSITIVE,
+    "interaction_range": POSITIVE,
+    "offset": POSITIVE,
+    "saturation": vector(2),
+    "goal": vector(2),
+    "waypoints": vectors(3, "[t, x, y]"),
+    "v_max": POSITIVE,
+    "omega_max": POSITIVE,
+    "delay_compensation": string(("none", "extrapolate")),
+}
+
+_WORLD: dict[str, Parser] = {
+    "rate": POSITIVE,
+    "sensor_range": POSITIVE,
+    "robot_radius": POSITIVE,
+    "integrator": string(("arc", "rk4")),
+    "pose_noise": NON_NEGATIVE,
+    "heading_noise": NON_NEGATIVE,
+    "obstacle_noise": NON_NEGATIVE,
+}
+
+_ROBOT: dict[str, Parser] = {"id": integer(0), "pose": vector(3)}
+
+_FLEET: dict[str, Parser] = {
+    "count": integer(1),
+    "layout": string(("grid", "random")),
+    "spacing": POSITIVE,
+    "origin": vector(2),
+    "heading": ANY_NUMBER,
+}
+
+_OBSTACLES: dict[str, tuple[type, dict[str, Parser]]] = {
+    "circle": (Circle, {"center": vector(2), "radius": POSITIVE}),
+    "segment": (Segment, {"start": vector(2), "end": vector(2)}),
+    "polygon": (Polygon, {"vertices": vectors(2, "[x, y]", minimum=3)}),
+}
+
+_NETWORK: dict[str, Parser] = {
+    "mode": string(("peer", "client")),
+    "listen": endpoints(listen=True),
+    "connect": endpoints(listen=False),
+    "world_listen": endpoints(listen=True),
+    "zenoh_config": string(),
+}
+
+_RUNTIME: dict[str, Parser] = {
+    "watchdog": POSITIVE,
+    "neighbour_timeout": POSITIVE,
+    "world_timeout": POSITIVE,
+    "on_world_lost": string(("wait", "exit")),
+    "join_timeout": POSITIVE,
+    "sense_phase": string(("staggered", "together")),
+}
+
+_FORMATION: dict[str, Parser] = {
+    "shape": string(SHAPES),
+    "spacing": POSITIVE,
+    "offsets": vectors(2, "[x, y]"),
+}
+
+# Every section's dataclass and parser table, for the tests that hold them to one another
+# and to the README. [links] has its own table in net/links.py; [[obstacles]] one per type.
+TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
+    "scenario": (ScenarioConfig, _SCENARIO),
+    "control": (ControlConfig, _CONTROL),
+    "world": (WorldConfig, _WORLD),
+    "robots": (RobotConfig, _ROBOT),
+    "fleet": (FleetConfig, _FLEET),
+    "network": (NetworkConfig, _NETWORK),
+    "runtime": (RuntimeConfig, _RUNTIME),
+    "formation": (FormationConfig, _FORMATION),
+}
+
+
+def _control(raw: Any) -> ControlConfig:
+    c = parse_section(ControlConfig, raw, "control", _CONTROL)
+    if "interaction_range" not in raw:
+        c = dataclasses.replace(c, interaction_range=DEFAULT_RANGE[c.avoidance])
+    if c.a > c.b:
+        raise ConfigError("control.a", f"must be ≤ control.b (0 < a ≤ b), got a={c.a:g}, "
+                                       f"b={c.b:g}")
+    if c.interaction_range <= c.d:
+        raise ConfigError("control.interaction_range", f"must be greater than control.d "
+                                                       f"({c.d:g}), got {c.interaction_range:g}")
+    if not c.saturation[0] < c.saturation[1]:
+        raise ConfigError("control.saturation", f"needs min < max, got {list(c.saturation)}")
+    if any(b[0] <= a[0] for a, b in zip(c.waypoints, c.waypoints[1:], strict=False)):
         raise ConfigError("control.waypoints", "times must increase")
-    out = ControlConfig(
-        avoidance=avoidance,
-        rate=t.number("rate", 20.0, low=0.0, low_open=True),
-        a=a, b=b,
-        h=t.number("h", 0.2, low=0.0, high=1.0, low_open=True, high_open=True),
-        epsilon=t.number("epsilon", 0.1, low=0.0, low_open=True),
-        kp=t.number("kp", 0.2, low=0.0),
-        ki=t.number("ki", 0.05, low=0.0),
-        c1_beta=t.number("c1_beta", 0.3, low=0.0),
-        c1_gamma=t.number("c1_gamma", 0.25, low=0.0),
-        d=d,
-        d_obstacle=t.number("d_obstacle", 1.5, low=0.0, low_open=True),
-        interaction_range=c,
-        offset=t.number("offset", 0.2, low=0.0, low_open=True),
-        saturation=saturation,
-        goal=t.vector("goal", (8.0, -3.0), 2),
-        waypoints=wp,
-        v_max=t.number("v_max", None, low=0.0, low_open=True),
-        omega_max=t.number("omega_max", None, low=0.0, low_open=True),
-        delay_compensation=t.string("delay_compensation", "none", ("none", "extrapolate")))
-    t.done()
-    return out
+    return c
 
 
-def _world(raw: dict, control_rate: float) -> WorldConfig:
-    t = _Table(raw, "world")
-    rate = t.number("rate", 100.0, low=0.0, low_open=True)
-    ratio = rate / control_rate
+def _world(raw: Any, control_rate: float) -> WorldConfig:
+    w = parse_section(WorldConfig, raw, "world", _WORLD)
+    ratio = w.rate / control_rate
     if ratio < 1.0 - 1e-9 or abs(ratio - round(ratio)) > 1e-9:
         raise ConfigError("world.rate", f"must be a whole multiple of control.rate "
-                                        f"({control_rate:g} Hz), got {rate:g}")
-    out = WorldConfig(
-        rate=rate,
-        sensor_range=t.number("sensor_range", 5.0, low=0.0, low_open=True),
-        robot_radius=t.number("robot_radius", 0.3, low=0.0, low_open=True),
-        integrator=t.string("integrator", "arc", ("arc", "rk4")),
-        pose_noise=t.number("pose_noise", 0.0, low=0.0),
-        heading_noise=t.number("heading_noise", 0.0, low=0.0),
-        obstacle_noise=t.number("obstacle_noise", 0.0, low=0.0))
-    t.done()
-    return out
+                                        f"({control_rate:g} Hz), got {w.rate:g}")
+    return w
 
 
 def _robots(raw: Any) -> tuple[RobotConfig, ...]:
     if not isinstance(raw, list):
         raise ConfigError("robots", "must be an array of tables ([[robots]])")
-    robots, seen = [], set()
+    robots: list[RobotConfig] = []
     for k, item in enumerate(raw):
-        t = _Table(item, f"robots[{k}]")
-        rid = t.integer("id", None, low=0, required=True)
-        if rid in seen:
-            raise ConfigError(f"robots[{k}].id", f"duplicate robot id {rid}")
-        seen.add(rid)
-        robots.append(RobotConfig(rid, t.vector("pose", None, 3, required=True)))
-        t.done()
+        robot = parse_section(RobotConfig, item, f"robots[{k}]", _ROBOT)
+        if any(r.id == robot.id for r in robots):
+            raise ConfigError(f"robots[{k}].id", f"duplicate robot id {robot.id}")
+        robots.append(robot)
     return tuple(sorted(robots, key=lambda r: r.id))
 
 
-def _fleet(raw: dict, seed: int) -> tuple[RobotConfig, ...]:
+def _fleet(raw: Any, seed: int) -> tuple[RobotConfig, ...]:
     """A generated start layout: `count` robots on a grid or at seeded random places."""
-    t = _Table(raw, "fleet")
-    count = t.integer("count", None, low=1, required=True)
-    layout = t.string("layout", "grid", ("grid", "random"))
-    spacing = t.number("spacing", 2.0, low=0.0, low_open=True)
-    origin = np.array(t.vector("origin", (0.0, 0.0), 2))
-    heading = t.number("heading", 0.0)
-    t.done()
-    if layout == "grid":
-        cols = math.ceil(math.sqrt(count))
-        k = np.arange(count)
-        xy = origin + spacing * np.stack([k % cols, k // cols], axis=-1)
+    f = parse_section(FleetConfig, raw, "fleet", _FLEET)
+    origin = np.array(f.origin)
+    if f.layout == "grid":
+        cols = math.ceil(math.sqrt(f.count))
+        k = np.arange(f.count)
+        xy = origin + f.spacing * np.stack([k % cols, k // cols], axis=-1)
     else:
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5EED]))
-        side = spacing * math.ceil(math.sqrt(count))
-        xy = _random_layout(rng, count, side, 0.5 * spacing, origin)
-    return tuple(RobotConfig(i, (float(x), float(y), heading)) for i, (x, y) in enumerate(xy))
+        side = f.spacing * math.ceil(math.sqrt(f.count))
+        xy = _random_layout(rng, f.count, side, 0.5 * f.spacing, origin)
+    return tuple(RobotConfig(i, (float(x), float(y), f.heading)) for i, (x, y) in enumerate(xy))
 
 
 def _random_layout(rng: np.random.Generator, count: int, side: float, min_gap: float,
@@ -401,94 +512,28 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
         raise ConfigError("obstacles", "must be an array of tables ([[obstacles]])")
     out: list[Obstacle] = []
     for k, item in enumerate(raw):
-        t = _Table(item, f"obstacles[{k}]")
-        kind = t.string("type", None, ("circle", "segment", "polygon"))
-        if kind is None:
-            raise ConfigError(t.key("type"), "is required (circle, segment or polygon)")
-        if kind == "circle":
-            out.append(Circle(t.vector("center", None, 2, required=True),
-                              t.number("radius", None, low=0.0, low_open=True, required=True)))
-        elif kind == "segment":
-            start, end = (t.vector("start", None, 2, required=True),
-                          t.vector("end", None, 2, required=True))
-            if start == end:
-                raise ConfigError(t.key("end"), "must differ from start")
-            out.append(Segment(start, end))
-        else:
-            vertices = t.get("vertices", None)
-            if not isinstance(vertices, list) or len(vertices) < 3:
-                raise ConfigError(t.key("vertices"), "must be a list of at least 3 [x, y]")
-            out.append(Polygon(tuple(_vector(v, 2, f"{t.key('vertices')}[{i}]")
-                                     for i, v in enumerate(vertices))))
-        t.done()
+        name = f"obstacles[{k}]"
+        if not isinstance(item, dict):
+            raise ConfigError(name, f"must be a table, got {type(item).__name__}")
+        if "type" not in item:
+            raise ConfigError(f"{name}.type", "is required (circle, segment or polygon)")
+        kind = string(tuple(_OBSTACLES))(item["type"], f"{name}.type")
+        cls, parsers = _OBSTACLES[kind]
+        obstacle = parse_section(cls, {k: v for k, v in item.items() if k != "type"}, name,
+                                 parsers)
+        if isinstance(obstacle, Segment) and obstacle.start == obstacle.end:
+            raise ConfigError(f"{name}.end", "must differ from start")
+        out.append(obstacle)
     return tuple(out)
 
 
-def _network(raw: dict) -> NetworkConfig:
-    t = _Table(raw, "network")
-    out = NetworkConfig(
-        mode=t.string("mode", "peer", ("peer", "client")),
-        listen=_endpoints(t, "listen"),
-        connect=_endpoints(t, "connect"),
-        world_listen=_endpoints(t, "world_listen", ("tcp/127.0.0.1:7447",)),
-        zenoh_config=t.string("zenoh_config", None))
-    t.done()
-    return out
-
-
-def _endpoints(t: _Table, key: str, default: tuple[str, ...] = ()) -> tuple[str, ...]:
-    values = t.strings(key, default)
-    for value in values:
-        check_endpoint(value, t.key(key), listen=key != "connect")
-    return values
-
-
-def check_endpoint(value: str, key: str, listen: bool = False) -> str:
-    """A Zenoh locator `proto/address[:port]`, e.g. `tcp/127.0.0.1:7447`.
-
-    Port 0 (any free port) is allowed only where the endpoint is listened on.
-    """
-    proto, _, address = value.partition("/")
-    if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not address:
-        raise ConfigError(key, f"not a Zenoh endpoint (like tcp/127.0.0.1:7447): {value!r}")
-    if proto in ("tcp", "udp", "tls", "quic", "ws"):
-        host, sep, port = address.rpartition(":")
-        low = 0 if listen else 1
-        if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
-            raise ConfigError(key, f"endpoint needs host:port with a port in {low}..65535: "
-                                   f"{value!r}")
-    return value
-
-
-def _runtime(raw: dict) -> RuntimeConfig:
-    t = _Table(raw, "runtime")
-    out = RuntimeConfig(
-        watchdog=t.number("watchdog", 0.5, low=0.0, low_open=True),
-        neighbour_timeout=t.number("neighbour_timeout", 1.0, low=0.0, low_open=True),
-        world_timeout=t.number("world_timeout", 1.0, low=0.0, low_open=True),
-        on_world_lost=t.string("on_world_lost", "wait", ("wait", "exit")),
-        join_timeout=t.number("join_timeout", 30.0, low=0.0, low_open=True),
-        sense_phase=t.string("sense_phase", "staggered", ("staggered", "together")))
-    t.done()
-    return out
-
-
-def _formation(raw: dict) -> FormationConfig:
-    from zformation.control.formation import SHAPES
-
-    t = _Table(raw, "formation")
-    shape = t.string("shape", None, SHAPES)
-    spacing = t.number("spacing", 2.0, low=0.0, low_open=True)
-    offsets_raw = t.get("offsets", [])
-    if not isinstance(offsets_raw, list):
-        raise ConfigError("formation.offsets", "must be a list of [x, y]")
-    offsets = tuple(_vector(o, 2, f"formation.offsets[{k}]") for k, o in enumerate(offsets_raw))
-    if shape is not None and offsets:
+def _formation(raw: Any) -> FormationConfig:
+    f = parse_section(FormationConfig, raw, "formation", _FORMATION)
+    if f.shape is not None and f.offsets:
         raise ConfigError("formation.offsets", "give either formation.shape or offsets, not both")
-    if shape is None and not offsets:
+    if not f.is_template:
         raise ConfigError("formation.shape", "is required (or give formation.offsets)")
-    t.done()
-    return FormationConfig(shape=shape, spacing=spacing, offsets=offsets)
+    return f
 
 
 def parse_config(raw: dict) -> Config:
@@ -499,7 +544,7 @@ def parse_config(raw: dict) -> Config:
     for name in ("scenario", "control", "world"):
         if name not in raw:
             raise ConfigError(name, f"missing section [{name}]")
-    scenario = _scenario(raw["scenario"])
+    scenario = parse_section(ScenarioConfig, raw["scenario"], "scenario", _SCENARIO)
     control = _control(raw["control"])
     world = _world(raw["world"], control.rate)
     if "robots" in raw and "fleet" in raw:
@@ -514,14 +559,12 @@ def parse_config(raw: dict) -> Config:
     config = Config(
         scenario=scenario, control=control, world=world, robots=robots,
         obstacles=_obstacles(raw.get("obstacles", [])),
-        network=_network(raw.get("network", {})),
-        runtime=_runtime(raw.get("runtime", {})),
+        network=parse_section(NetworkConfig, raw.get("network", {}), "network", _NETWORK),
+        runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
         formation=formation)
-    if formation.shape is not None or formation.offsets:
-        from zformation.control.formation import validate_template
-
-        validate_template(config)
+    if formation.is_template:
+        validate_template(formation, config.ids, world.robot_radius, control.interaction_range)
     return config
 
 

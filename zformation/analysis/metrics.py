@@ -13,7 +13,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from zformation.config import Config, parse_config
-from zformation.control.formation import desired_distances, offsets_for
 from zformation.control.geometry import ObstacleSet
 from zformation.net.messages import is_counts
 from zformation.runlog import RunLog
@@ -50,8 +49,8 @@ def judged_pairs(config: Config, final_xy: np.ndarray) -> np.ndarray:
     if n <= ALL_PAIRS_LIMIT:
         return np.array([(i, j) for i in range(n) for j in range(i + 1, n)],
                         dtype=int).reshape(-1, 2)
-    if offsets_for(config) is not None:
-        d_star = desired_distances(config)
+    if config.formation.is_template:
+        d_star = config.desired_distances()
         nearest = np.min(d_star + np.diag(np.full(n, np.inf)), axis=1)
         return np.argwhere(np.triu(d_star <= 1.01 * nearest[:, None], 1))
     return close_pairs(np.nan_to_num(final_xy, nan=1e12), config.control.interaction_range)
@@ -83,12 +82,12 @@ def compute_metrics(log: RunLog) -> Metrics:
     final = dist[-1]
     radius = config.world.robot_radius
     settled = times >= config.scenario.settle_time
-    template = offsets_for(config) is not None
+    template = config.formation.is_template
     reference = final
     template_error = None
     if template:
         column = [config.ids.index(i) for i in ids]
-        d_star = desired_distances(config)[np.ix_(column, column)]
+        d_star = config.desired_distances()[np.ix_(column, column)]
         reference = d_star[pairs[:, 0], pairs[:, 1]]
         template_error = float(np.nanmax(np.abs(final - reference))) if len(pairs) else 0.0
     deviation = np.abs(dist - reference)

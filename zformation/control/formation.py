@@ -7,17 +7,28 @@ d_ij = ‖o_i − o_j‖, and φ_α uses d_α,ij = ‖d_ij‖_σ instead of the 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
 from zformation.control.sigma import sigma_norm_of_distance
 from zformation.errors import ConfigError
 
-if TYPE_CHECKING:
-    from zformation.config import Config
-
 SHAPES = ("square", "line", "wedge", "circle", "grid", "hexagon")
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """``[formation]``: a named template with its spacing, or one offset per robot."""
+
+    shape: str | None = None
+    spacing: float = 2.0
+    offsets: tuple[tuple[float, float], ...] = ()
+
+    @property
+    def is_template(self) -> bool:
+        """False for the paper's law: one distance d for every pair."""
+        return self.shape is not None or bool(self.offsets)
 
 
 def template_offsets(shape: str, n: int, spacing: float) -> np.ndarray:
@@ -64,51 +75,51 @@ def _hex_lattice(n: int) -> np.ndarray:
     return np.array(points[:n])
 
 
-def offsets_for(config: Config) -> np.ndarray | None:
-    """The template offsets of a config, or None for the paper's single distance d."""
-    f = config.formation
-    if f.offsets:
-        return np.array(f.offsets, dtype=float)
-    if f.shape is not None:
-        return template_offsets(f.shape, len(config.robots), f.spacing)
+def offsets_for(formation: FormationConfig, n: int) -> np.ndarray | None:
+    """The template offsets (n, 2) for a fleet of n, or None for the paper's single d."""
+    if formation.offsets:
+        return np.array(formation.offsets, dtype=float)
+    if formation.shape is not None:
+        return template_offsets(formation.shape, n, formation.spacing)
     return None
 
 
-def desired_distances(config: Config) -> np.ndarray:
-    """d*_ij (N, N) in ascending id order: template distances, or d everywhere off-diagonal."""
-    offsets = offsets_for(config)
-    n = len(config.robots)
+def desired_distances(formation: FormationConfig, n: int, d: float) -> np.ndarray:
+    """d*_ij (n, n) in ascending id order: template distances, or d everywhere off-diagonal."""
+    offsets = offsets_for(formation, n)
     if offsets is None:
-        return config.control.d * (1.0 - np.eye(n))
+        return d * (1.0 - np.eye(n))
     return np.linalg.norm(offsets[:, None, :] - offsets[None, :, :], axis=-1)
 
 
-def desired_sigma_distances(config: Config) -> np.ndarray | None:
-    """‖d_ij‖_σ (N, N) for a template, None without one (φ_α then uses ‖d‖_σ)."""
-    if offsets_for(config) is None:
+def desired_sigma_distances(formation: FormationConfig, n: int, d: float, epsilon: float
+                            ) -> np.ndarray | None:
+    """‖d_ij‖_σ (n, n) for a template, None without one (φ_α then uses ‖d‖_σ)."""
+    if not formation.is_template:
         return None
-    return sigma_norm_of_distance(desired_distances(config), config.control.epsilon)
+    return sigma_norm_of_distance(desired_distances(formation, n, d), epsilon)
 
 
-def validate_template(config: Config) -> None:
-    """One offset per robot, no two closer than two radii, held edges within range."""
-    offsets = offsets_for(config)
-    n = len(config.robots)
-    if len(offsets) != n:
+def validate_template(formation: FormationConfig, ids: tuple[int, ...], robot_radius: float,
+                      interaction_range: float) -> None:
+    """One offset per robot, no two closer than two radii, held edges within range c."""
+    n = len(ids)
+    offsets = offsets_for(formation, n)
+    if offsets is None or len(offsets) != n:
         raise ConfigError("formation.offsets", f"needs one offset per robot ({n}), "
-                                               f"got {len(offsets)}")
-    dist = desired_distances(config) + np.diag(np.full(n, np.inf))
-    if n > 1 and dist.min() < 2.0 * config.world.robot_radius:
+                                               f"got {0 if offsets is None else len(offsets)}")
+    dist = desired_distances(formation, n, 0.0) + np.diag(np.full(n, np.inf))
+    if n > 1 and dist.min() < 2.0 * robot_radius:
         i, j = np.unravel_index(np.argmin(dist), dist.shape)
-        key = "formation.offsets" if config.formation.offsets else "formation.spacing"
-        raise ConfigError(key, f"template places robots {config.ids[i]} and {config.ids[j]} "
+        key = "formation.offsets" if formation.offsets else "formation.spacing"
+        raise ConfigError(key, f"template places robots {ids[i]} and {ids[j]} "
                                f"{dist.min():.3g} m apart, closer than two robot radii "
-                               f"({2.0 * config.world.robot_radius:g} m, world.robot_radius)")
-    held = dist < config.control.interaction_range
+                               f"({2.0 * robot_radius:g} m, world.robot_radius)")
+    held = dist < interaction_range
     if n > 1 and not _connected(held):
         needed = next(d for d in np.unique(dist[np.isfinite(dist)]) if _connected(dist <= d))
         raise ConfigError("control.interaction_range",
-                          f"{config.control.interaction_range:g} m does not cover the "
+                          f"{interaction_range:g} m does not cover the "
                           f"template's edges: the graph of pairs closer than it is split "
                           f"(it needs more than {needed:.3g} m, and pairs meant to be held "
                           f"well inside it: φ_α fades out towards c)")

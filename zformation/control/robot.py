@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.formation import desired_sigma_distances
 from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import obstacle_push, robot_velocity
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
@@ -71,7 +70,7 @@ class RobotController:
         self.integral = np.zeros(2)
         self.velocity = np.zeros(2)  # u_i last commanded, shared for delay compensation
         self._pushes = PushCache(config)
-        sigma_d = desired_sigma_distances(config)
+        sigma_d = config.desired_sigma_distances()
         row = config.ids.index(robot_id)
         self._d_alpha = (None if sigma_d is None
                          else {j: sigma_d[row, c] for c, j in enumerate(config.ids)})

@@ -16,8 +16,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from zformation.config import NetworkConfig, check_endpoint
+from zformation.config import NetworkConfig
 from zformation.errors import ConfigError
+from zformation.net.endpoints import check_endpoint
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
 

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.formation import desired_sigma_distances
 from zformation.control.laws import control_update, neighbour_edges, obstacle_push
 from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
@@ -49,7 +48,7 @@ class _Fleet:
         self.params = config.control.law_params()
         self.integral = np.zeros((n, 2))
         self.velocity = np.zeros((n, 2))
-        self.sigma_d = desired_sigma_distances(config)
+        self.sigma_d = config.desired_sigma_distances()
 
     def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float) -> np.ndarray:
         c = self.config.control

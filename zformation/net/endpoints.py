@@ -1,0 +1,27 @@
+"""Zenoh endpoints (locators) as text, checked without importing zenoh.
+
+`check_endpoint` is the rule for ``proto/address[:port]`` that both the config's
+``[network]`` lists and the command line's ``--listen`` / ``--connect`` follow.
+"""
+
+from zformation.errors import ConfigError
+
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+_WITH_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(value: str, key: str, listen: bool = False) -> str:
+    """A Zenoh locator `proto/address[:port]`, e.g. `tcp/127.0.0.1:7447`; errors name `key`.
+
+    Port 0 (any free port) is allowed only where the endpoint is listened on.
+    """
+    proto, _, address = value.partition("/")
+    if proto not in PROTOCOLS or not address:
+        raise ConfigError(key, f"not a Zenoh endpoint (like tcp/127.0.0.1:7447): {value!r}")
+    if proto in _WITH_PORT:
+        host, sep, port = address.rpartition(":")
+        low = 0 if listen else 1
+        if not sep or not host or not port.isdigit() or not low <= int(port) < 65536:
+            raise ConfigError(key, f"endpoint needs host:port with a port in {low}..65535: "
+                                   f"{value!r}")
+    return value
