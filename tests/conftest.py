@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import random
 import re
@@ -21,6 +22,9 @@ PORT_RANGE = (20000, 32000)
 STOP_TIMEOUT = 10.0  # s for a child to exit after SIGTERM before it is killed
 
 
+_handed_out: set[int] = set()
+
+
 def _port_is_free(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         try:
@@ -30,15 +34,47 @@ def _port_is_free(port: int) -> bool:
     return True
 
 
-@pytest.fixture
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+def pick_free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now and that this test run
+    has not handed out before (for module-scoped fixtures; tests take `free_port`)."""
     rng = random.Random(os.getpid() ^ time.monotonic_ns())
     for _ in range(200):
         port = rng.randrange(*PORT_RANGE)
-        if _port_is_free(port):
+        if port not in _handed_out and _port_is_free(port):
+            _handed_out.add(port)
             return port
     raise RuntimeError("no free loopback port found")
+
+
+@pytest.fixture
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now (`pick_free_port`)."""
+    return pick_free_port()
+
+
+@pytest.fixture
+def zformation_main(capsys):
+    """Run the command line in this process: ``zformation_main(*args)`` gives (exit status,
+    stdout, stderr) of ``cli.main(args)``, much faster than a new interpreter. The signal
+    handlers a node command installs are put back afterwards."""
+    from zformation.cli import main
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def run(*args: object) -> tuple[int, str, str]:
+        capsys.readouterr()
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse's errors
+            code = exc.code
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    try:
+        yield run
+    finally:
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
 
 
 class Proc:
@@ -96,6 +132,30 @@ class Proc:
                     raise AssertionError(
                         f"{self.name}: no line matching {pattern!r} ({why}); "
                         f"{stream} so far:\n" + "\n".join(lines[-60:]))
+                self._cond.wait(min(left, 0.5))
+
+    def events(self) -> list[dict]:
+        """The status events (``--json``: JSON lines on stdout) so far, in order."""
+        with self._cond:
+            return [json.loads(line) for line in self.lines["stdout"] if line.startswith("{")]
+
+    def wait_event(self, role: str, event: str, timeout: float, **fields) -> dict:
+        """The first status event of `role` named `event` whose fields include `fields`
+        (a ``--json`` node; the `say` lines on stderr are for people)."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                for e in self.events():
+                    if (e["role"] == role and e["event"] == event
+                            and all(e.get(k) == v for k, v in fields.items())):
+                        return e
+                left = deadline - time.monotonic()
+                if self._closed["stdout"] or left <= 0:
+                    why = "closed its stdout" if self._closed["stdout"] else "timed out"
+                    raise AssertionError(
+                        f"{self.name}: no status event {role} {event} {fields} ({why}); "
+                        f"events so far: {self.events()[-30:]}\nstderr:\n"
+                        + "\n".join(self.lines["stderr"][-40:]))
                 self._cond.wait(min(left, 0.5))
 
     def text(self, stream: str = "stderr") -> str:

@@ -23,6 +23,18 @@ def zf(*args: str | Path) -> list[str]:
     return [sys.executable, "-m", "zformation", *map(str, args)]
 
 
+def launched(processes, launch, timeout: float) -> dict[str, int]:
+    """{role: pid} of the six children of a `zformation launch --json` once it has started
+    them all (from its status events), each adopted for teardown."""
+    pids = {}
+    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
+        event = launch.wait_event("launch", "started", timeout, child=role)
+        assert event["pid"] == launch.pid
+        pids[role] = event["child_pid"]
+        processes.adopt(pids[role])
+    return pids
+
+
 def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 

@@ -1,7 +1,8 @@
 """Configuration loading and validation (zformation.config) and how the CLI reports errors.
 
-Every broken config runs the real command line in a subprocess: exit status 2, exactly one
-line on stderr naming the file and the dotted key, and never a traceback.
+Every broken config runs the command line (`cli.main`, in this process; one case and the
+valid config also through a real `python -m zformation`): exit status 2, exactly one line
+on stderr naming the file and the dotted key, and never a traceback.
 """
 
 import subprocess
@@ -118,23 +119,37 @@ def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
                           text=True, cwd=cwd, timeout=60)
 
 
-@pytest.mark.parametrize(("text", "extra", "key"), [c[1:] for c in BROKEN],
-                         ids=[c[0] for c in BROKEN])
-def test_broken_config_is_one_line_and_status_2(tmp_path, text, extra, key):
-    path = tmp_path / "scenario.toml"
-    if text is not None:
-        path.write_text(text, encoding="utf-8")
-    out = tmp_path / "run.mcap"
-    result = run_cli("sim", str(path), "--out", str(out), *extra, cwd=tmp_path)
-    assert result.returncode == 2, result.stderr
-    assert "Traceback" not in result.stderr and "Traceback" not in result.stdout
-    lines = result.stderr.splitlines()
-    assert len(lines) == 1, result.stderr
+def assert_one_line_naming(code: int, stdout: str, stderr: str, path: Path, key: str | None):
+    assert code == 2, stderr
+    assert "Traceback" not in stderr and "Traceback" not in stdout
+    lines = stderr.splitlines()
+    assert len(lines) == 1, stderr
     line = lines[0]
+    assert line.startswith("zformation sim: error: "), line
     assert str(path) in line, line
     if key is not None:
         after_file = line.split(str(path), 1)[1]
         assert f" {key}: " in after_file, line
+
+
+@pytest.mark.parametrize(("text", "extra", "key"), [c[1:] for c in BROKEN],
+                         ids=[c[0] for c in BROKEN])
+def test_broken_config_is_one_line_and_status_2(zformation_main, tmp_path, text, extra, key):
+    path = tmp_path / "scenario.toml"
+    if text is not None:
+        path.write_text(text, encoding="utf-8")
+    out = tmp_path / "run.mcap"
+    assert_one_line_naming(*zformation_main("sim", path, "--out", out, *extra), path, key)
+    assert not out.exists()
+
+
+def test_broken_config_through_the_real_entry_point(tmp_path):
+    """The same, from a new interpreter: what a user sees (no traceback, status 2)."""
+    path = tmp_path / "scenario.toml"
+    path.write_text(edit("rate = 20.0", "rate = 20.0\nh = 1.2"), encoding="utf-8")
+    out = tmp_path / "run.mcap"
+    result = run_cli("sim", str(path), "--out", str(out), cwd=tmp_path)
+    assert_one_line_naming(result.returncode, result.stdout, result.stderr, path, "control.h")
     assert not out.exists()
 
 
@@ -219,13 +234,17 @@ def test_default_interaction_range_follows_the_law(tmp_path):
 
 
 def test_defaults_are_table_one():
-    config = load_config(CONFIGS / "paper_fig5.toml")
+    """On a config that sets nothing but one robot: every value below is a default."""
+    config = parse_config({"scenario": {}, "control": {}, "world": {},
+                           "robots": [{"id": 0, "pose": [0.0, 0.0, 0.0]}]})
     c = config.control
     assert (c.a, c.b, c.h, c.epsilon, c.kp, c.ki) == (1.0, 1.0, 0.2, 0.1, 0.2, 0.05)
     assert (c.c1_beta, c.c1_gamma, c.d, c.d_obstacle, c.offset) == (0.3, 0.25, 2.0, 1.5, 0.2)
     assert c.saturation == (-0.3, 0.3)
     assert c.goal == (8.0, -3.0)
     assert c.v_max is None and c.omega_max is None
+    assert (c.avoidance, c.interaction_range, c.rate) == ("consensus", 5.0, 20.0)
+    assert config.world.rate == 100.0 and config.world.sensor_range == 5.0
     assert config.ticks == 1200 and config.substeps == 5
 
 

@@ -18,6 +18,8 @@ import pytest
 import yaml
 import zenoh
 
+from zformation.config import load_config
+
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 COMPOSE = DEPLOY / "compose.yaml"
@@ -140,17 +142,17 @@ def test_compose_clients_use_the_router(compose: dict) -> None:
 
 
 def test_compose_robots_are_the_config_robots(compose: dict) -> None:
-    import tomllib
-
+    """Every config a service runs has exactly the robots compose starts ([[robots]] or a
+    generated [fleet], as the nodes read it)."""
+    checked = 0
     for service in compose["services"].values():
         if service["command"][0] == "router":
             continue
         config = service["command"][1]
-        source = host_path(config, bind_mounts(service, DEPLOY))
-        with source.open("rb") as f:
-            ids = {r["id"] for r in tomllib.load(f).get("robots", [])}
-        if ids:
-            assert ids == set(ROBOT_IDS), f"{config}: robots {ids}, compose runs {ROBOT_IDS}"
+        ids = set(load_config(host_path(config, bind_mounts(service, DEPLOY))).ids)
+        assert ids == set(ROBOT_IDS), f"{config}: robots {ids}, compose runs {ROBOT_IDS}"
+        checked += 1
+    assert checked == len(compose["services"]) - 1
 
 
 @pytest.mark.parametrize("path", [COMPOSE, COMPOSE_TLS], ids=lambda p: p.name)

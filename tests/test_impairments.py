@@ -14,17 +14,15 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
-import os
 import queue
-import random
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet import FIG5, FLEET, IDS, endpoint, events_of, net_set, zf
+from conftest import pick_free_port
+from fleet import FIG5, FLEET, IDS, endpoint, events_of, launched, net_set, zf
 
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
 from zformation.analysis.sweep import COLUMNS
@@ -52,26 +50,6 @@ def sets_of(overrides: list[str]) -> list[str]:
     return [arg for item in overrides for arg in ("--set", item)]
 
 
-_used_ports: set[int] = set()
-
-
-def fresh_port() -> int:
-    """A loopback port nothing listens on (below the ephemeral range), new to this module."""
-    rng = random.Random(os.getpid() ^ time.monotonic_ns())
-    for _ in range(200):
-        port = rng.randrange(20000, 32000)
-        if port in _used_ports:
-            continue
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        _used_ports.add(port)
-        return port
-    raise RuntimeError("no free loopback port found")
-
-
 def batch(tmp_path: Path, name: str, overrides: list[str]) -> RunLog:
     """A batch run of paper_fig5 in this process (no network), read back from its MCAP."""
     out = tmp_path / f"{name}.mcap"
@@ -84,17 +62,15 @@ def start_launch(processes, tmp_path: Path, name: str, overrides: list[str], por
     """`zformation launch`; returns the launcher once its six children are started (and
     adopted for teardown), and the run log path."""
     out = tmp_path / f"{name}.mcap"
-    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", clock,
+    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", clock, "--json",
                                 *sets_of(overrides), *net_set(port)), f"launch {name}",
                              cwd=tmp_path)
-    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
-        match = launch.wait_line(rf"^\[launch \d+\] started {role}: pid (\d+)$", STARTUP)
-        processes.adopt(int(match[1]))
+    launched(processes, launch, STARTUP)
     return launch, out
 
 
 def lockstep(processes, tmp_path: Path, name: str, overrides: list[str]) -> RunLog:
-    launch, out = start_launch(processes, tmp_path, name, overrides, fresh_port())
+    launch, out = start_launch(processes, tmp_path, name, overrides, pick_free_port())
     assert launch.wait(120) == 0, launch.text()
     log = read_run_log(out)
     assert not log.truncated
@@ -246,10 +222,10 @@ def test_lockstep_with_impairments_is_reproducible_and_depends_on_the_seed(proce
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes, tmp_path):
-    port = fresh_port()
+    port = pick_free_port()
     launch, out = start_launch(processes, tmp_path, "realtime", ["scenario.duration=15"],
                                port, clock="realtime")
-    launch.wait_line(r"\[world \d+\] realtime run of 15 s with robots \[0, 1, 2, 3\]", STARTUP)
+    launch.wait_event("world", "start", STARTUP, clock="realtime", robots=list(IDS))
 
     # the run is going once every robot has sent two link reports (after ~2 s of run)
     reports: queue.Queue[LinkReport] = queue.Queue()
@@ -275,7 +251,7 @@ def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes,
                             capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert impair.returncode == 0, impair.stderr
     assert "links all of fleet paper: {'loss': '100%'}" in impair.stdout, impair.stdout
-    launch.wait_line(r"\[world \d+\] links all changed: \{'loss': '100%'\}", 10)
+    launch.wait_event("world", "impair", 10, links=None, change={"loss": "100%"})
     for i in IDS:
         launch.wait_line(rf"\[robot {i} \d+\] links from all changed: \{{'loss': '100%'\}}",
                          10)
@@ -369,7 +345,7 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     done = subprocess.run(zf("sweep", FIG5, "--delay", "0,200", "--loss", "0,0.5", "--seeds", "1",
                              "--compensation", "none,extrapolate", "--workers", "2",
                              "--out", out, "--set", "scenario.duration=20",
-                             *net_set(fresh_port())),
+                             *net_set(pick_free_port())),
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "8 runs in" in done.stdout, done.stdout
@@ -403,7 +379,7 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
 ])
 def test_bad_sweep_arguments_are_one_line_and_status_2(tmp_path, args, key):
     out = tmp_path / "sweep"
-    done = subprocess.run(zf("sweep", FIG5, *args, "--out", out, *net_set(fresh_port())),
+    done = subprocess.run(zf("sweep", FIG5, *args, "--out", out, *net_set(pick_free_port())),
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert done.returncode == 2, (done.stdout, done.stderr)
     lines = done.stderr.strip().splitlines()

@@ -43,11 +43,15 @@ def test_realtime_run_loses_nothing(processes, free_port, tmp_path):
     config.write_text(scenario(free_port))
     out = tmp_path / "load.mcap"
     launch = processes.start([sys.executable, "-m", "zformation", "launch", str(config),
-                              "--out", str(out), "--clock", "realtime"], "launch")
+                              "--out", str(out), "--clock", "realtime", "--json"], "launch")
     assert launch.wait(240) == 0, launch.text()[-3000:]
     text = launch.text()
-    sent = [int(n) for n in re.findall(r"\[(?:world|robot \d+) \d+\].*? sent (\d+) messages",
-                                       text)]
+    # the world's count from its status event; the robots' from their exit lines (the robot
+    # node has no status events yet)
+    sent = [launch.wait_event("world", "end", 1)["sent"]]
+    sent += [int(n) for n in re.findall(r"\[robot \d+ \d+\].*? sent (\d+) messages", text)]
     assert len(sent) == ROBOTS + 1, text[-3000:]  # the world and every robot said it
     meta = read_raw(out).metadata["zformation.recorder"]
     assert int(meta["received"]) == int(meta["written"]) == sum(sent)
+    recorder = launch.wait_event("recorder", "end", 1)
+    assert recorder["received"] == recorder["written"] == sum(sent)

@@ -26,6 +26,7 @@ completes, but the direct-link assertion below fails.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import random
 import re
@@ -144,6 +145,15 @@ class Proc:
     def output(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
+    def event(self, name: str) -> dict | None:
+        """Its first status event `name` (``--json`` lines in the output), if any yet."""
+        for line in self.output().splitlines():
+            if line.startswith("{") and line.endswith("}"):
+                event = json.loads(line)
+                if event["event"] == name:
+                    return event
+        return None
+
 
 class Fleet:
     """Child processes inside namespaces; their output goes to one log file each."""
@@ -162,16 +172,17 @@ class Fleet:
         self.procs.append(proc)
         return proc
 
-    def wait_line(self, proc: Proc, text: str, deadline: float) -> None:
-        """Poll the process's output for `text` until the monotonic deadline."""
+    def wait_event(self, proc: Proc, name: str, deadline: float) -> dict:
+        """Poll the process's output for its status event `name` until the deadline."""
         while time.monotonic() < deadline:
-            if text in proc.output():
-                return
+            event = proc.event(name)
+            if event is not None:
+                return event
             if proc.popen.poll() is not None:
                 pytest.fail(f"{proc.name} exited ({proc.popen.returncode}) before "
-                            f"saying {text!r}:\n{self.dump()}")
+                            f"its {name!r} event:\n{self.dump()}")
             time.sleep(0.05)
-        pytest.fail(f"{proc.name} did not say {text!r} in time:\n{self.dump()}")
+        pytest.fail(f"{proc.name} sent no {name!r} event in time:\n{self.dump()}")
 
     def wait_exit(self, proc: Proc, deadline: float) -> int:
         try:
@@ -234,11 +245,12 @@ def test_robots_on_separate_hosts_complete_the_scenario(net: Net, fleet: Fleet,
     client = ["--mode", "client", "--connect", router_ep]
     run_log = tmp_path / "run.mcap"
 
-    router = fleet.start("router", net.hosts[0], "router", "--listen", router_ep)
-    fleet.wait_line(router, "Zenoh router listening on", time.monotonic() + START_DEADLINE)
+    router = fleet.start("router", net.hosts[0], "router", "--listen", router_ep, "--json")
+    listening = fleet.wait_event(router, "listening", time.monotonic() + START_DEADLINE)
+    assert listening["endpoints"] == [router_ep], listening
 
     world = fleet.start("world", net.hosts[0], "world", *_sets(), "--clock", "lockstep",
-                        "--expect-recorder", *client)
+                        "--expect-recorder", "--json", *client)
     recorder = fleet.start("recorder", net.hosts[0], "record", *_sets(), "--out",
                            str(run_log), *client)
     robots = {}
@@ -269,9 +281,9 @@ def test_robots_on_separate_hosts_complete_the_scenario(net: Net, fleet: Fleet,
     assert fleet.wait_exit(recorder, deadline) == 0, fleet.dump()
     for rid, proc in robots.items():
         assert fleet.wait_exit(proc, deadline) == 0, f"robot {rid}\n{fleet.dump()}"
-    world_out = world.output()
-    assert "finished at t = 10.00 s" in world_out, fleet.dump()
-    assert "rejected 0 messages" in world_out, fleet.dump()
+    end = world.event("end")
+    assert end is not None and end["completed"], fleet.dump()
+    assert end["t"] == pytest.approx(DURATION) and end["rejected"] == {}, end
     assert cross_host_link is not None, (
         f"no direct TCP connection between the robots of {net.hosts[1]} and "
         f"{net.hosts[2]}: states went through the router only\n{fleet.dump()}")

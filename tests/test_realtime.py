@@ -14,7 +14,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from fleet import FIG5, FLEET, IDS, events_of, net_set, zf
+from fleet import FIG5, FLEET, IDS, events_of, launched, net_set, zf
 
 from zformation.runlog import read_run_log
 
@@ -24,15 +24,10 @@ STARTUP = 30.0
 
 def launch(processes, tmp_path, port: int, seconds: float, *sets: str):
     out = tmp_path / "rt.mcap"
-    proc = processes.start(zf("launch", FIG5, "--out", out, "--clock", "realtime",
+    proc = processes.start(zf("launch", FIG5, "--out", out, "--clock", "realtime", "--json",
                               *net_set(port), "--set", f"scenario.duration={seconds}", *sets),
                            "launch", cwd=tmp_path)
-    pids = {}
-    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
-        match = proc.wait_line(rf"^\[launch \d+\] started {role}: pid (\d+)$", STARTUP)
-        pids[role] = int(match[1])
-        processes.adopt(pids[role])
-    return proc, pids, out
+    return proc, launched(processes, proc, STARTUP), out
 
 
 def sense_offsets(out) -> np.ndarray:
@@ -76,7 +71,7 @@ def test_a_paused_world_skips_ticks_and_a_paused_robot_skips_stale_senses(proces
     seconds = 8.0
     proc, pids, out = launch(processes, tmp_path, free_port, seconds,
                              "--set", "runtime.world_timeout=0.3")
-    proc.wait_line(r"\[world \d+\] realtime run of", STARTUP)
+    proc.wait_event("world", "start", STARTUP, clock="realtime")
     time.sleep(2.0)
     os.kill(pids["world"], signal.SIGSTOP)  # the world falls 0.6 s (12 periods) behind
     time.sleep(0.6)

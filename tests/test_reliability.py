@@ -21,10 +21,8 @@ import contextlib
 import io
 import json
 import os
-import random
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -35,8 +33,19 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from conftest import Processes, pid_alive
-from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
+from conftest import Processes, pick_free_port, pid_alive
+from fleet import (
+    FIG5,
+    FLEET,
+    IDS,
+    batch_log,
+    endpoint,
+    events_of,
+    launched,
+    net_set,
+    wait_listening,
+    zf,
+)
 
 from zformation.analysis.metrics import compute_metrics, format_summary, rejections
 from zformation.config import NetworkConfig
@@ -52,20 +61,6 @@ DETECT = 1.0  # s: the issue's bound for noticing a crashed process
 TRAJECTORY_TOL = 1e-6  # m
 FUZZ_PER_KEY = 10_000
 REJECTED = re.compile(r"rejected (\d+) messages (\{.*\})")
-
-
-def pick_port() -> int:
-    """A free loopback port below the ephemeral range (as the conftest fixture picks it)."""
-    rng = random.Random(os.getpid() ^ time.monotonic_ns())
-    for _ in range(200):
-        port = rng.randrange(20000, 32000)
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
-    raise RuntimeError("no free loopback port found")
 
 
 def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
@@ -202,7 +197,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     victim = 1
     duration = 40 if clock == "lockstep" else 10
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
+    world = processes.start(zf("world", FIG5, "--clock", clock, "--json", *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
         obs.wait_connected()
@@ -213,7 +208,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
 
         killed_at = time.monotonic()
         robots[victim].popen.kill()
-        world.wait_line(rf"robot {victim} left: stopped", 10)
+        world.wait_event("world", "left", 10, robot=victim)
         line_after = time.monotonic() - killed_at
         left_at, left = obs.wait_event("left", 10, rid=victim, after=killed_at)
         event_after = left_at - killed_at
@@ -333,8 +328,9 @@ def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, f
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
         obs.wait_connected()
-        recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
-        recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
+        recorder = processes.start(zf("record", FIG5, "--out", out, "--json", *sets),
+                                   "recorder")
+        recorder.wait_event("recorder", "recording", STARTUP)
         robots = [processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS]
         obs.wait_tick(int(4.0 * RATE), STARTUP)
@@ -378,13 +374,9 @@ def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path
 
     sets = ["--set", "scenario.duration=30", *net_set(free_port)]
     out = tmp_path / "launched.mcap"
-    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", "realtime", *sets),
-                             "launch", cwd=tmp_path)
-    pids = {}
-    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
-        match = launch.wait_line(rf"^\[launch \d+\] started {role}: pid (\d+)$", STARTUP)
-        pids[role] = int(match[1])
-        processes.adopt(pids[role])
+    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", "realtime", "--json",
+                                *sets), "launch", cwd=tmp_path)
+    pids = launched(processes, launch, STARTUP)
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
         obs.wait_tick(int(2.0 * RATE), STARTUP)
@@ -732,9 +724,8 @@ sys.exit(main())
 class FuzzRun:
     sent: dict[str, dict[str, int]]
     summary: dict
-    world: str  # stderr texts
-    robots: dict[int, str]
-    recorder: str
+    ends: dict[str, dict]  # the world's and the recorder's "end" status events
+    robots: dict[int, str]  # stderr texts
     codes: dict[str, int]
     log: object  # RunLog
     batch: object  # RunLog
@@ -790,7 +781,7 @@ def fuzz_total(sent: dict[str, dict[str, int]], key: str, skip: tuple[str, ...] 
 def fuzz_run(tmp_path_factory) -> FuzzRun:
     """One lockstep run of paper_fig5 (10 s) under the fuzzer, and its batch reference."""
     tmp = tmp_path_factory.mktemp("fuzz")
-    port = pick_port()
+    port = pick_free_port()
     sets = ["--set", "scenario.duration=10", *net_set(port)]
     batch = batch_log(tmp, sets[:2])
     script = tmp / "fuzzer.py"
@@ -799,14 +790,14 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
     procs = Processes()
     try:
         world = procs.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder",
-                               *sets), "world")
+                               "--json", *sets), "world")
         wait_listening(port, STARTUP)
         fuzzer = procs.start([sys.executable, str(script), endpoint(port), FLEET,
                               ",".join(map(str, IDS)), str(FUZZ_PER_KEY), "6"], "fuzzer")
         robots = {i: procs.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in IDS}
         fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
-        recorder = procs.start(zf("record", FIG5, "--out", out, *sets), "recorder")
+        recorder = procs.start(zf("record", FIG5, "--out", out, "--json", *sets), "recorder")
 
         def progress() -> str:  # the last truth tick the fuzzer saw
             ticks = re.findall(r"^tick \d+$", fuzzer.text("stdout"), re.MULTILINE)
@@ -821,11 +812,23 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         codes["fuzzer"] = fuzzer.wait(60)
         summary = json.loads(summary_line)
         assert "error" not in summary, summary
-        return FuzzRun(summary["sent"], summary, world.text(),
-                       {i: r.text() for i, r in robots.items()}, recorder.text(), codes,
-                       read_run_log(out), batch)
+        ends = {"world": world.wait_event("world", "end", 1),
+                "recorder": recorder.wait_event("recorder", "end", 1)}
+        return FuzzRun(summary["sent"], summary, ends,
+                       {i: r.text() for i, r in robots.items()}, codes, read_run_log(out),
+                       batch)
     finally:
         procs.cleanup()
+
+
+def rejected_by(run: FuzzRun, who: str) -> tuple[int, dict[str, int]]:
+    """(N, {reason: count}) that `who` reported rejecting: the world's and the recorder's
+    status events; a robot's last "rejected N messages {...}" line (robots have no status
+    events yet)."""
+    if who in run.ends:
+        counts = run.ends[who]["rejected"]
+        return sum(counts.values()), counts
+    return rejected_line(run.robots[int(who.split()[1])], who)
 
 
 @pytest.mark.slow
@@ -854,7 +857,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     # commands for a tick just passed (re-sent by a robot) come on top.
     must = sum(fuzz_total(sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
     must += fuzz_total(sent, impair)
-    total, reasons = rejected_line(fuzz_run.world, "world")
+    total, reasons = rejected_by(fuzz_run, "world")
     assert must <= total <= must + 2000, (must, total, reasons)
     for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
                    "id_mismatch", "wrong_tick", "bad_impair"):
@@ -868,10 +871,10 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     # says: all but the forgeries that only the receivers' state can tell.
     semantic = ("id_mismatch", "past_tick", "future_tick", "huge_value", "bad_change")
     must = sum(fuzz_total(sent, key, skip=semantic) for key in sent)
-    total, reasons = rejected_line(fuzz_run.recorder, "recorder")
+    total, reasons = rejected_by(fuzz_run, "recorder")
     assert total == must, (must, total, reasons)
     report.append(f"recorder: {total} {reasons}")
-    for rid, text in fuzz_run.robots.items():
+    for rid in fuzz_run.robots:
         # A robot silently drops states of ticks it is done with (genuine re-sends look the
         # same) and its own id looped back; everything else the fuzzer sent it must count.
         must = fuzz_total(sent, f"zf/{FLEET}/robot/{rid}/sense")
@@ -880,7 +883,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
             skip = ("past_tick",) if j != rid else ("past_tick", "future_tick")
             must += fuzz_total(sent, f"zf/{FLEET}/robot/{j}/state", skip)
         most = must + sum(sent[f"zf/{FLEET}/robot/{j}/state"].get("past_tick", 0) for j in IDS)
-        total, reasons = rejected_line(text, f"robot {rid}")
+        total, reasons = rejected_by(fuzz_run, f"robot {rid}")
         assert must <= total <= most + 200, (rid, must, total, most, reasons)
         for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
                        "id_mismatch", "old_tick", "future_tick", "bad_crc", "no_crc",
@@ -890,10 +893,9 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     # ... and the log says the same: robots in their last /links report, world, recorder
     in_log = rejections(fuzz_run.log)
     summary = format_summary(compute_metrics(fuzz_run.log))  # what `analyze` prints
-    for who, text in (("world", fuzz_run.world), ("recorder", fuzz_run.recorder),
-                      *((f"robot {rid}", text) for rid, text in fuzz_run.robots.items())):
-        assert in_log[who] == rejected_line(text, who)[1], (who, in_log.get(who))
-        total = rejected_line(text, who)[0]
+    for who in ("world", "recorder", *(f"robot {rid}" for rid in fuzz_run.robots)):
+        total, reasons = rejected_by(fuzz_run, who)
+        assert in_log[who] == reasons, (who, in_log.get(who))
         assert f"messages rejected by {who}: {total} " in summary, summary
     print("\nrejected:\n  " + "\n  ".join(report))
 
@@ -918,8 +920,8 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     out = tmp_path / "malformed.mcap"
     world = processes.start(zf("world", FIG5, *sets), "world")  # waits for robots meanwhile
     wait_listening(free_port, STARTUP)
-    recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
-    recorder.wait_line(r"recording zf/paper/\*\* to", STARTUP)
+    recorder = processes.start(zf("record", FIG5, "--out", out, "--json", *sets), "recorder")
+    recorder.wait_event("recorder", "recording", STARTUP)
     with Observer(free_port) as obs:
         obs.wait_for("the recorder's token", lambda: f"zf/{FLEET}/alive/recorder" in obs.tokens,
                      STARTUP)
@@ -937,8 +939,8 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     recorded = read_raw(out).messages
     for leaf, payload in MALFORMED:
         assert (payload in [d for _, d in recorded[f"zf/{FLEET}/{leaf}"]]), leaf
-    total, reasons = rejected_line(recorder.text(), "recorder")
-    assert total == len(MALFORMED), reasons
+    reasons = recorder.wait_event("recorder", "end", 1)["rejected"]
+    assert sum(reasons.values()) == len(MALFORMED), reasons
 
 
 def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
@@ -1051,8 +1053,9 @@ def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file
 
 # == 3. bad configuration and arguments ====================================================
 
-# Runs a command with zenoh.open and subprocess.Popen replaced by tripwires: a command that
-# opens a session (or starts a child) before rejecting its input exits 97 (or 98).
+# The command runs with zenoh.open and subprocess.Popen replaced by tripwires: a command
+# that opens a session (or starts a child) before rejecting its input fails the test. In this
+# process (cli.main) for every case, and through `python -m zformation` once per command.
 GUARDED = r'''
 import subprocess
 import sys
@@ -1077,6 +1080,26 @@ from zformation.cli import main  # noqa: E402
 
 sys.exit(main(sys.argv[1:]))
 '''
+
+
+class Tripwire(BaseException):
+    """Raised by a guarded zenoh.open or subprocess.Popen (cli.main catches no BaseException
+    beyond KeyboardInterrupt, so it reaches the test)."""
+
+
+@pytest.fixture
+def guarded(monkeypatch):
+    import zenoh
+
+    def no_session(*args, **kwargs):
+        raise Tripwire("a Zenoh session was opened")
+
+    def no_child(args, *rest, **kwargs):
+        raise Tripwire(f"a process was started: {args}")
+
+    monkeypatch.setattr(zenoh, "open", no_session)
+    monkeypatch.setattr(subprocess, "Popen", no_child)
+
 
 BAD_CONFIG = {  # --set value -> the key the error line must name
     'network.world_listen=["tcp/nohost"]': "network.world_listen",
@@ -1113,19 +1136,36 @@ def _bad_input_cases():
             yield pytest.param(command, args.split(), key, id=f"{command}-{args}")
 
 
+def assert_rejected_before_any_session(command: str, code: int, stdout: str, stderr: str,
+                                       key: str, out: Path, tmp_path: Path) -> None:
+    lines = stderr.splitlines()
+    assert "GUARD" not in stderr, stderr
+    assert code == 2, (code, stderr)
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith(f"zformation {command}: error: "), lines
+    assert key in lines[0], lines
+    assert stdout == ""
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize(("command", "extra", "key"), list(_bad_input_cases()))
 def test_bad_input_is_one_line_and_status_2_before_any_session(command, extra, key, free_port,
-                                                               tmp_path):
+                                                               tmp_path, guarded,
+                                                               zformation_main):
     out = tmp_path / "never.mcap"
+    code, stdout, stderr = zformation_main(*_command(command, out), *net_set(free_port), *extra)
+    assert_rejected_before_any_session(command, code, stdout, stderr, key, out, tmp_path)
+
+
+@pytest.mark.parametrize("command", ["sim", "world", "robot", "record", "launch"])
+def test_bad_input_through_the_real_entry_point(command, free_port, tmp_path):
+    """One case per command in a new interpreter, the tripwires patched in there."""
+    out = tmp_path / "never.mcap"
+    extra = ["--set", "links.loss=1.5"] if command == "sim" else ["--connect", "notanendpoint"]
+    key = "links.loss" if command == "sim" else "--connect"
     done = subprocess.run([sys.executable, "-c", GUARDED, *_command(command, out),
                            *net_set(free_port), *extra], capture_output=True, text=True,
                           timeout=60, cwd=tmp_path)
-    lines = done.stderr.splitlines()
-    assert "GUARD" not in done.stderr, done.stderr
-    assert done.returncode == 2, (done.returncode, done.stderr)
-    assert len(lines) == 1, done.stderr
-    assert lines[0].startswith(f"zformation {command}: error: "), lines
-    assert key in lines[0], lines
-    assert done.stdout == ""
-    assert not out.exists()
-    assert list(tmp_path.iterdir()) == [], list(tmp_path.iterdir())
+    assert_rejected_before_any_session(command, done.returncode, done.stdout, done.stderr, key,
+                                       out, tmp_path)

@@ -127,10 +127,17 @@ def test_same_config_gives_byte_identical_files(run_file, config, tmp_path):
     assert again.read_bytes() == run_file.read_bytes()
 
 
-def test_a_different_config_gives_a_different_file(run_file, tmp_path):
+def test_a_different_gain_gives_a_different_trajectory(run_file, tmp_path):
+    """The override reaches the controller: same start, different paths (not just a
+    different stored config)."""
     other = tmp_path / "other.mcap"
     run_batch(load_config(FIG5, ["scenario.duration=5", "control.kp=0.3"]), other)
-    assert other.read_bytes() != run_file.read_bytes()
+    base, changed = read_run_log(run_file), read_run_log(other)
+    assert changed.config["control"]["kp"] == 0.3 and base.config["control"]["kp"] == 0.2
+    assert changed.poses.shape == base.poses.shape
+    np.testing.assert_array_equal(changed.poses[0], base.poses[0])
+    gap = np.linalg.norm(changed.poses[-1, :, :2] - base.poses[-1, :, :2], axis=-1)
+    assert gap.min() > 1e-3, gap
 
 
 def test_own_reader_agrees(run_file, config):

@@ -19,7 +19,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet import FIG5, FLEET, IDS, batch_log, endpoint, events_of, net_set, wait_listening, zf
+from fleet import (
+    FIG5,
+    FLEET,
+    IDS,
+    batch_log,
+    endpoint,
+    events_of,
+    launched,
+    net_set,
+    wait_listening,
+    zf,
+)
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import NetworkConfig
@@ -67,24 +78,18 @@ def assert_same_trajectory(run, batch) -> None:
 
 def start_launch(processes, tmp_path: Path, out: Path, sets: list[str], clock: str = "lockstep"):
     """`zformation launch`; returns (launcher Proc, {role: pid}) once all six are started."""
-    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", clock, *sets),
-                             "launch", cwd=tmp_path)
-    pids = {}
-    for role in ("world", "recorder", *(f"robot {i}" for i in IDS)):
-        match = launch.wait_line(rf"^\[launch (\d+)\] started {role}: pid (\d+)$", STARTUP)
-        assert int(match[1]) == launch.pid
-        pids[role] = int(match[2])
-        processes.adopt(pids[role])
-    return launch, pids
+    launch = processes.start(zf("launch", FIG5, "--out", out, "--clock", clock, "--json",
+                                *sets), "launch", cwd=tmp_path)
+    return launch, launched(processes, launch, STARTUP)
 
 
 def start_fleet(processes, out: Path, sets: list[str], port: int, robots=IDS):
     """world (lockstep, waiting for the recorder), recorder and robots, each started by hand."""
-    world = processes.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder", *sets),
-                            "world")
+    world = processes.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder",
+                               "--json", *sets), "world")
     wait_listening(port, STARTUP)
-    recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
-    recorder.wait_line(rf"recording zf/{FLEET}/\*\* to", STARTUP)
+    recorder = processes.start(zf("record", FIG5, "--out", out, "--json", *sets), "recorder")
+    recorder.wait_event("recorder", "recording", STARTUP, out=str(out))
     started = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                for i in robots}
     return world, recorder, started
@@ -98,7 +103,8 @@ def test_lockstep_launch_runs_six_processes_and_equals_batch(processes, free_por
     assert len(set(pids.values())) == 6
     assert launch.pid not in pids.values()
 
-    launch.wait_line(r"\[world (\d+)\] lockstep run of 20 s with robots \[0, 1, 2, 3\]", STARTUP)
+    start = launch.wait_event("world", "start", STARTUP)
+    assert (start["clock"], start["robots"], start["pid"]) == ("lockstep", list(IDS), pids["world"])
     expected = {"world": ("world",), "recorder": ("record",),
                 **{f"robot {i}": ("robot", str(i)) for i in IDS}}
     for role, pid in pids.items():  # while the run is going
@@ -107,7 +113,6 @@ def test_lockstep_launch_runs_six_processes_and_equals_batch(processes, free_por
         assert parent == launch.pid, f"{role} (pid {pid}) is not the launcher's child"
         argv = cmdline(pid)
         assert zformation_role(argv) == expected[role], (role, argv)
-    assert f"[world {pids['world']}] lockstep run of" in launch.text()
 
     assert launch.wait(120) == 0, launch.text()
     run = read_run_log(out)
@@ -271,15 +276,16 @@ def test_robot_started_by_hand_joins_the_run(processes, free_port, tmp_path):
     out = tmp_path / "run.mcap"
     world, recorder, robots = start_fleet(processes, out, sets, free_port, robots=(0, 1, 2))
     for i in (0, 1, 2):
-        world.wait_line(rf"\] robot {i} joined$", STARTUP)
+        world.wait_event("world", "joined", STARTUP, robot=i)
     assert world.popen.poll() is None
-    assert "lockstep run of" not in world.text(), "the world started without robot 3"
+    assert "start" not in [e["event"] for e in world.events()], "started without robot 3"
 
     robots[3] = processes.start(zf("robot", FIG5, "--id", 3, *sets), "robot 3")
-    world.wait_line(r"\] robot 3 joined$", STARTUP)
-    world.wait_line(r"lockstep run of 10 s with robots \[0, 1, 2, 3\]", STARTUP)
+    world.wait_event("world", "joined", STARTUP, robot=3)
+    world.wait_event("world", "start", STARTUP, robots=list(IDS))
     assert world.wait(60) == 0, world.text()
-    world.wait_line(r"finished at t = 10\.00 s", 1)
+    end = world.wait_event("world", "end", 1)
+    assert end["completed"] and end["t"] == pytest.approx(10.0) and end["ticks"] == 10 * RATE
     for i, robot in robots.items():
         assert robot.wait(20) == 0, (i, robot.text())
     assert recorder.wait(20) == 0, recorder.text()
@@ -300,7 +306,7 @@ def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, 
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
     out = tmp_path / "run.mcap"
     world, recorder, robots = start_fleet(processes, out, sets, free_port)
-    world.wait_line(rf"lockstep run of {duration} s with robots \[0, 1, 2, 3\]", STARTUP)
+    world.wait_event("world", "start", STARTUP, robots=list(IDS))
 
     # a few ticks of truth first, seen by a client of our own
     ticks: queue.Queue[int] = queue.Queue()
@@ -323,11 +329,12 @@ def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, 
         os.kill(robots[leaver].pid, signal.SIGTERM)
     sent_at = time.monotonic()
 
-    world.wait_line(rf"\] robot {leaver} left: stopped$", 10)
+    world.wait_event("world", "left", 10, robot=leaver)
     assert time.monotonic() - sent_at < 10
     assert robots[leaver].wait(10) == 0, robots[leaver].text()
     assert world.wait(60) == 0, world.text()  # no deadlock waiting for robot 2's commands
-    world.wait_line(rf"finished at t = {duration}\.00 s", 1)
+    end = world.wait_event("world", "end", 1)
+    assert end["completed"] and end["t"] == pytest.approx(duration)
     for i, robot in robots.items():
         assert robot.wait(20) == 0, (i, robot.text())
     assert recorder.wait(20) == 0, recorder.text()

@@ -108,7 +108,11 @@ def test_same_config_and_seed_give_a_byte_identical_log(tmp_path):
                          "world.obstacle_noise=0.02"])
     c = tmp_path / "c.mcap"
     run_batch(other, c)
-    assert c.read_bytes() != a.read_bytes()
+    # another seed draws other noise: the sensed poses and so the paths differ, from the
+    # same start (the stored config differs too, so bytes alone would prove nothing)
+    first, second = read_run_log(a).poses, read_run_log(c).poses
+    np.testing.assert_array_equal(first[0], second[0])
+    assert np.linalg.norm(first[-1, :, :2] - second[-1, :, :2], axis=-1).min() > 1e-4
 
 
 def test_local_view_path_equals_vectorised_path(tmp_path):

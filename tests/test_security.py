@@ -26,7 +26,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -38,6 +37,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import pick_free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -70,12 +70,6 @@ try:
 finally:
     session.close()
 """
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _json(value: object) -> str:
@@ -269,7 +263,7 @@ def router_config_file(certs: Path, endpoint: str, out: Path, *, acl: bool = Tru
 @pytest.fixture(scope="module")
 def fleet(certs: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
     work = tmp_path_factory.mktemp("router")
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{pick_free_port()}"
     config_file = router_config_file(certs, endpoint, work / "router.json")
     with running_router(config_file, work / "router.log"):
         yield Fleet(certs=certs, endpoint=endpoint)
@@ -403,7 +397,7 @@ def test_the_router_acl_is_what_stops_the_forgery(certs: Path, tmp_path: Path) -
     """Negative control: the same clients through the same router with access_control
     disabled do deliver the forged command. The clients carry no ACL of their own: in
     zenoh 1.10.2 the router's interceptors filter its clients' ingress puts."""
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{pick_free_port()}"
     config_file = router_config_file(certs, endpoint, tmp_path / "router.json", acl=False)
     with running_router(config_file, tmp_path / "router.log"):
         fleet = Fleet(certs=certs, endpoint=endpoint)
@@ -566,7 +560,7 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
     The processes use the shipped configs with only the certificate paths changed, as a
     deployment would; a recorder-certificate session watches.
     """
-    endpoint = f"tls/127.0.0.1:{free_port()}"
+    endpoint = f"tls/127.0.0.1:{pick_free_port()}"
     fleet = Fleet(certs=certs, endpoint=endpoint)
     router_file = router_config_file(certs, endpoint, tmp_path / "router.json")
 
@@ -627,11 +621,18 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
         for proc in procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
-        for proc in procs.values():
+        killed = []
+        for name, proc in procs.items():
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(timeout=5)
+                killed.append(name)
         for log in logs.values():
             log.close()
+    assert wanted <= got, sorted(wanted - got)
+    # every process ran until told to stop, then stopped cleanly on SIGTERM
+    assert not killed, f"did not stop on SIGTERM: {killed}"
+    codes = {name: proc.returncode for name, proc in procs.items()}
+    assert set(codes.values()) == {0}, codes

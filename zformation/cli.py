@@ -10,10 +10,14 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 from zformation.errors import ConfigError, RunLogError
+from zformation.net.endpoints import NetOptions
+from zformation.nodes import status
 
 EXIT_BAD_INPUT = 2
+JSON_HELP = "also write status events as JSON lines on stdout (zformation/nodes/status.py)"
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -35,7 +39,7 @@ def _net_args(p: argparse.ArgumentParser) -> None:
 class OneLineParser(argparse.ArgumentParser):
     """argparse whose errors are one line (no usage block) and exit with status 2."""
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
@@ -64,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--expect-recorder", action="store_true",
                    help="wait for a recorder before the first tick")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
 
     p = sub.add_parser("robot", help="one robot process")
     _config_args(p)
@@ -76,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--out", required=True, help="RUN.mcap")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
 
     p = sub.add_parser("launch", help="the main job: world, robots and recorder as processes")
     _config_args(p)
@@ -84,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
+    p.add_argument("--json", action="store_true",
+                   help="status events and the summary as JSON lines on stdout")
 
     p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
     _config_args(p)
@@ -111,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a Zenoh router, for deployments across machines")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
     return parser
 
 
@@ -165,9 +174,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _net_options(args: argparse.Namespace):
-    from zformation.net.zenoh_session import NetOptions
-
+def _net_options(args: argparse.Namespace) -> NetOptions:
     return NetOptions(connect=tuple(args.connect), listen=tuple(args.listen),
                       mode=getattr(args, "mode", None), zenoh_config=args.zenoh_config)
 
@@ -233,12 +240,18 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1
-    print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
     log = read_run_log(out)
-    print(format_summary(compute_metrics(log)))
+    metrics = compute_metrics(log)
     from zformation.analysis.plots import plot_run
 
-    print(f"figure: {plot_run(log, args.plot or out.with_suffix('.png'))}")
+    figure = plot_run(log, args.plot or out.with_suffix(".png"))
+    if status.enabled():
+        status.emit("launch", "summary", out=str(out), code=code, figure=str(figure),
+                    metrics=metrics.to_dict())
+        return code
+    print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
+    print(format_summary(metrics))
+    print(f"figure: {figure}")
     return code
 
 
@@ -283,7 +296,7 @@ def cmd_impair(args: argparse.Namespace) -> int:
     from zformation.net import keys
     from zformation.net.links import LinkParams, apply_change
     from zformation.net.messages import Impair
-    from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+    from zformation.net.zenoh_session import Bus, zenoh_config
 
     change: dict = {"clear": True} if args.clear else {}
     for key in ("delay", "jitter", "distribution", "loss", "duplicate", "reorder", "corrupt",
@@ -316,14 +329,15 @@ def cmd_impair(args: argparse.Namespace) -> int:
 
 def cmd_router(args: argparse.Namespace) -> int:
     from zformation.config import NetworkConfig
-    from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+    from zformation.net.zenoh_session import Bus, zenoh_config
     from zformation.nodes.common import say, stop_event
 
     options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
     stop = stop_event()
     with Bus(zenoh_config(NetworkConfig(), options, "router")):
-        say("router", f"Zenoh router listening on "
-                      f"{', '.join(args.listen or NetworkConfig().world_listen)}")
+        endpoints = list(args.listen or NetworkConfig().world_listen)
+        say("router", f"Zenoh router listening on {', '.join(endpoints)}")
+        status.emit("router", "listening", endpoints=endpoints)
         while not stop.wait(0.5):
             pass
     return 0
@@ -337,6 +351,7 @@ COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": c
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    status.set_enabled(args.command != "analyze" and getattr(args, "json", False))
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, RunLogError) as exc:

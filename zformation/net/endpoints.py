@@ -1,13 +1,25 @@
-"""Zenoh endpoints (locators) as text, checked without importing zenoh.
+"""Zenoh endpoints (locators) and the command line's network options, without zenoh.
 
 `check_endpoint` is the rule for ``proto/address[:port]`` that both the config's
 ``[network]`` lists and the command line's ``--listen`` / ``--connect`` follow.
 """
 
+from dataclasses import dataclass
+
 from zformation.errors import ConfigError
 
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
 _WITH_PORT = ("tcp", "udp", "tls", "quic", "ws")
+
+
+@dataclass(frozen=True)
+class NetOptions:
+    """Command-line network options; they override the config's [network] section."""
+
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: str | None = None
+    zenoh_config: str | None = None
 
 
 def check_endpoint(value: str, key: str, listen: bool = False) -> str:

@@ -12,25 +12,15 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Any
 
 import zenoh
 
 from zformation.config import NetworkConfig
 from zformation.errors import ConfigError
-from zformation.net.endpoints import check_endpoint
+from zformation.net.endpoints import NetOptions, check_endpoint
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
-
-
-@dataclass(frozen=True)
-class NetOptions:
-    """Command-line network options; they override the config's [network] section."""
-
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    mode: str | None = None
-    zenoh_config: str | None = None
 
 
 def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zenoh.Config:
@@ -165,7 +155,7 @@ class Bus:
         `capacity` are waiting, Zenoh holds the rest back (and its publishers block)."""
         return self._pending(key_expr, zenoh.handlers.FifoChannel(capacity))
 
-    def _pending(self, key_expr: str, handler) -> Pending:
+    def _pending(self, key_expr: str, handler: Any) -> Pending:
         sub = self._session.declare_subscriber(key_expr, handler)
         self._declared.append(sub)
         return Pending(sub)
@@ -182,7 +172,7 @@ class Bus:
         replies = self._session.get(key, timeout=timeout)
         return any(reply.ok is not None for reply in replies)
 
-    def undeclare(self, handle: object) -> None:
+    def undeclare(self, handle: Pending | zenoh.Subscriber) -> None:
         """Undeclare a subscriber returned by `subscribe`, `subscribe_ring` or `subscribe_fifo`."""
         sub = handle.subscriber if isinstance(handle, Pending) else handle
         self._declared.remove(sub)
@@ -214,5 +204,5 @@ class Bus:
     def __enter__(self) -> Bus:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()

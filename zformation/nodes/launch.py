@@ -23,6 +23,7 @@ from zformation.config import Config
 from zformation.net import keys
 from zformation.net.messages import MessageError, Truth
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, say
 
 STOP_TIMEOUT = 10.0  # s for a process to exit on its own before it is sent SIGTERM
@@ -74,10 +75,13 @@ class Launcher:
 
     def spawn(self, role: str, args: list[str]) -> Child:
         cmd = [sys.executable, "-m", "zformation", *args, *self.config_args, *self._net_args()]
+        if status.enabled() and not role.startswith("robot"):
+            cmd.append("--json")  # the children's status lines join ours on stdout
         child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
                                              start_new_session=True))
         self.children.append(child)
         say("launch", f"started {role}: pid {child.pid}")
+        status.emit("launch", "started", child=role, child_pid=child.pid)
         return child
 
     def run(self) -> int:

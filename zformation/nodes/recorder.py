@@ -32,6 +32,7 @@ from zformation.net.messages import (
     decode_obstacles,
 )
 from zformation.net.zenoh_session import Bus
+from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, Rejections, say
 from zformation.runlog import RunLogWriter
 
@@ -61,6 +62,7 @@ class RecorderNode:
             syncs = self.bus.serve(keys.sync_key(self.fleet))
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
             say("recorder", f"recording zf/{self.fleet}/** to {self.out}")
+            status.emit("recorder", "recording", out=str(self.out))
             flush = Deadline(FLUSH_EVERY)
             end: Deadline | None = None
             while not self.stop.is_set() and (end is None or (self.others
@@ -85,6 +87,8 @@ class RecorderNode:
                 "received": str(self.received), "written": str(log.written),
                 "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})
             written = log.written
+        status.emit("recorder", "end", received=self.received, written=written,
+                    rejected=self.rejected.to_dict())
         say("recorder", f"received {self.received} messages, wrote {written} to {self.out}; "
                         f"rejected {self.rejected.total} messages {self.rejected.to_dict()}")
         return 0

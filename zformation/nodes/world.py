@@ -28,6 +28,7 @@ from zformation.net.messages import (
     encode_obstacles,
 )
 from zformation.net.zenoh_session import Bus
+from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
@@ -76,6 +77,8 @@ class WorldNode:
         """Publish an event; joins and leaves before the run starts (the recorder may not
         be up yet) wait, and go out just before the "start" event."""
         event = Event(self.world.t, kind, robot_id, detail)
+        if kind != "end":  # the status line "end" comes last, with the counts (run)
+            status.emit("world", kind, t=event.t, robot=robot_id, **detail)
         if self.early_events is not None and kind in ("joined", "left"):
             self.early_events.append(event)
             return
@@ -215,6 +218,8 @@ class WorldNode:
         time.sleep(END_GRACE)  # let the "end" event reach everyone before the token goes
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, "world")
+        status.emit("world", "end", completed=finished, t=self.world.t, ticks=self.tick,
+                    sent=self.bus.sent, rejected=self.rejected.to_dict())
         say("world", f"{'finished' if finished else 'stopped'} at t = {self.world.t:.2f} s; "
                      f"sent {self.bus.sent} messages; rejected {self.rejected.total} messages "
                      f"{self.rejected.to_dict()}")

@@ -1,0 +1,40 @@
+"""Machine-readable status for programs and tests; the `say` lines on stderr are for people
+and free to change.
+
+A node started with ``--json`` also writes one JSON object per line on stdout for each
+thing another program may wait for or check, e.g.
+``{"role": "world", "pid": 4242, "event": "joined", "robot": 3}``. Events and their fields:
+
+* world: ``joined`` / ``left`` (``robot``), ``impair`` (``links``, ``change``), ``start``
+  (``clock``, ``duration``, ``robots``), ``end`` (``completed``, ``t``, ``ticks``, ``sent``,
+  ``rejected``);
+* recorder: ``recording`` (``out``), ``end`` (``received``, ``written``, ``rejected``);
+* launch: ``started`` (``child``, ``child_pid``), ``summary`` (``out``, ``code``,
+  ``figure``, ``metrics``: as ``zformation analyze --json``);
+* router: ``listening`` (``endpoints``).
+"""
+
+import json
+import os
+import sys
+from typing import Any
+
+_enabled = False
+
+
+def set_enabled(on: bool) -> None:
+    """Write status lines from now on, or stop (the command line's ``--json``)."""
+    global _enabled
+    _enabled = on
+
+
+def enabled() -> bool:
+    return _enabled
+
+
+def emit(role: str, event: str, **fields: Any) -> None:
+    """One status line on stdout, if enabled."""
+    if _enabled:
+        line = json.dumps({"role": role, "pid": os.getpid(), "event": event, **fields})
+        sys.stdout.write(line + "\n")  # one write: processes that share the pipe don't mix
+        sys.stdout.flush()
