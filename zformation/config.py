@@ -519,8 +519,8 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
             raise ConfigError(f"{name}.type", "is required (circle, segment or polygon)")
         kind = string(tuple(_OBSTACLES))(item["type"], f"{name}.type")
         cls, parsers = _OBSTACLES[kind]
-        obstacle = parse_section(cls, {k: v for k, v in item.items() if k != "type"}, name,
-                                 parsers)
+        keys = {k: v for k, v in item.items() if k != "type"}
+        obstacle: Obstacle = parse_section(cls, keys, name, parsers)
         if isinstance(obstacle, Segment) and obstacle.start == obstacle.end:
             raise ConfigError(f"{name}.end", "must differ from start")
         out.append(obstacle)

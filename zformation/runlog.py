@@ -75,7 +75,7 @@ class RunLogWriter:
     def __enter__(self) -> RunLogWriter:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 

@@ -176,7 +176,8 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
-    smallest, active, onsets = float("inf"), set(), 0
+    smallest, onsets = float("inf"), 0
+    active: set[tuple[int, int]] = set()
     for frame in np.nan_to_num(xy, nan=1e12):
         pairs = close_pairs(frame, max(collide, 1e-9) * 4.0)
         gaps = np.linalg.norm(frame[pairs[:, 0]] - frame[pairs[:, 1]], axis=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import matplotlib
@@ -9,12 +10,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
 from zformation.analysis.metrics import judged_pairs, pair_distances  # noqa: E402
 from zformation.config import parse_config  # noqa: E402
-from zformation.control.geometry import Circle, Polygon, Segment  # noqa: E402
+from zformation.control.geometry import Circle, Obstacle, Polygon, Segment  # noqa: E402
 from zformation.runlog import RunLog  # noqa: E402
 
 MAX_CURVES = 12
@@ -76,7 +79,7 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
     return _save(fig, out)
 
 
-def _draw_obstacles(ax, obstacles) -> None:
+def _draw_obstacles(ax: Axes, obstacles: Iterable[Obstacle]) -> None:
     first = True
     for o in obstacles:
         label = "obstacle" if first else None
@@ -91,7 +94,7 @@ def _draw_obstacles(ax, obstacles) -> None:
                                       label=label))
 
 
-def _draw_shape(ax, xy: np.ndarray, pairs: np.ndarray) -> None:
+def _draw_shape(ax: Axes, xy: np.ndarray, pairs: np.ndarray) -> None:
     for i, j in pairs:
         ax.plot([xy[i, 0], xy[j, 0]], [xy[i, 1], xy[j, 1]], "-", color="grey", lw=0.6,
                 alpha=0.6)
@@ -134,7 +137,7 @@ def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
     return _save(fig, out)
 
 
-def _save(fig, out: str | Path) -> Path:
+def _save(fig: Figure, out: str | Path) -> Path:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -6,6 +6,7 @@ p̂_{i,k} is the point of obstacle k's boundary nearest to p_i.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,15 +41,21 @@ class Polygon:
 Obstacle = Circle | Segment | Polygon
 
 
+def point(xy: Sequence[float] | np.ndarray) -> tuple[float, float]:
+    """(x, y) as two floats."""
+    x, y = xy
+    return float(x), float(y)
+
+
 def obstacle_from_dict(d: dict) -> Obstacle:
     """Inverse of ``to_dict``; the input is assumed validated (config or wire decoding)."""
     kind = d["type"]
     if kind == "circle":
-        return Circle(tuple(map(float, d["center"])), float(d["radius"]))
+        return Circle(point(d["center"]), float(d["radius"]))
     if kind == "segment":
-        return Segment(tuple(map(float, d["start"])), tuple(map(float, d["end"])))
+        return Segment(point(d["start"]), point(d["end"]))
     if kind == "polygon":
-        return Polygon(tuple(tuple(map(float, v)) for v in d["vertices"]))
+        return Polygon(tuple(point(v) for v in d["vertices"]))
     raise ValueError(f"unknown obstacle type {kind!r}")
 
 

@@ -101,7 +101,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from statistics import NormalDist
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -217,7 +217,7 @@ def _range(value: object, key: str) -> float:
     return math.inf if value is None else parse_length(value, key)
 
 
-_PARSERS: dict[str, Callable[[object, str], object]] = {
+_PARSERS: dict[str, Callable[[object, str], Any]] = {
     "delay": parse_duration,
     "jitter": parse_duration,
     "delay_correlation": parse_probability,

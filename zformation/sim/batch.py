@@ -23,7 +23,7 @@ from zformation.net.messages import Event, LinkReport, State, Truth, encode_obst
 from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import World
+from zformation.sim.world import Reading, World
 
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
 
@@ -63,7 +63,7 @@ class _Fleet:
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
 
 
-def _robot_step(ctl: RobotController, receiver: Receiver, sense, states: list[State],
+def _robot_step(ctl: RobotController, receiver: Receiver, sense: Reading, states: list[State],
                 payloads: list[bytes], t: float) -> np.ndarray:
     """One robot's tick as its process does it: offer what arrived, deliver, command."""
     for state, payload in zip(states, payloads, strict=True):
@@ -86,8 +86,8 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
     events_key = keys.world_key(fleet_name, "events")
     # per-robot path when robots see different things (noise, links) or when asked
     per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
-    controllers = [RobotController(i, config) for i in ids] if per_robot else None
-    receivers = [Receiver(config, i) for i in ids] if per_robot else None
+    controllers = [RobotController(i, config) for i in ids] if per_robot else []
+    receivers = [Receiver(config, i) for i in ids] if per_robot else []
     fleet = None if per_robot else _Fleet(config)
     monitor = CollisionMonitor(config, world.obstacles)
     links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
@@ -101,14 +101,15 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
             if k == config.ticks:
                 break
             senses = world.sense()
+            velocity = (fleet.velocity if fleet is not None
+                        else np.array([ctl.velocity for ctl in controllers]))
             states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
-                            tuple((controllers[n].velocity if per_robot
-                                   else fleet.velocity[n]).tolist()), t)
+                            (float(velocity[n, 0]), float(velocity[n, 1])), t)
                       for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
             payloads = [state.encode() for state in states]
             for key, payload in zip(state_keys, payloads, strict=True):
                 log.write(key, t_ns, payload)
-            if per_robot:
+            if fleet is None:
                 world.inputs = np.array([
                     _robot_step(ctl, receiver, s, states, payloads, t)
                     for ctl, receiver, s in zip(controllers, receivers, senses, strict=True)])

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.geometry import Circle, Obstacle, ObstacleSet, Polygon, Segment
+from zformation.control.geometry import Circle, Obstacle, ObstacleSet, Polygon, Segment, point
 from zformation.control.unicycle import integrate_arc, integrate_rk4, wrap_angle
 
 
@@ -87,8 +87,8 @@ class World:
 
 def perturb_obstacle(o: Obstacle, rng: np.random.Generator, sigma: float) -> Obstacle:
     """An obstacle estimate: Gaussian noise of std `sigma` on every coordinate (and radius)."""
-    def jitter(p: tuple[float, ...]) -> tuple[float, ...]:
-        return tuple(float(v) for v in np.asarray(p) + rng.normal(0.0, sigma, size=len(p)))
+    def jitter(p: tuple[float, float]) -> tuple[float, float]:
+        return point(np.asarray(p) + rng.normal(0.0, sigma, size=2))
 
     if isinstance(o, Circle):
         return Circle(jitter(o.center), max(1e-3, o.radius + float(rng.normal(0.0, sigma))))
