@@ -190,6 +190,22 @@ def _show_process_output(request):
 
 # == 1. crashes ============================================================================
 
+@contextlib.contextmanager
+def running_fleet(processes, port: int, sets: list[str], clock: str, ticks: int):
+    """A world (with status events) and robots 0..3 on `port`, watched by an Observer
+    connected before they start; yields (world, {id: robot}, observer) once the run has
+    passed tick `ticks`."""
+    world = processes.start(zf("world", FIG5, "--clock", clock, "--json", *sets), "world")
+    wait_listening(port, STARTUP)
+    with Observer(port) as obs:
+        obs.wait_connected()
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+                  for i in IDS}
+        obs.wait_event("start", STARTUP)
+        obs.wait_tick(ticks, STARTUP)
+        yield world, robots, obs
+
+
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     """SIGKILL robot 1: the world logs it gone within 1 s and freezes its pose, the others
@@ -197,15 +213,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     victim = 1
     duration = 40 if clock == "lockstep" else 10
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", clock, "--json", *sets), "world")
-    wait_listening(free_port, STARTUP)
-    with Observer(free_port) as obs:
-        obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-                  for i in IDS}
-        obs.wait_event("start", STARTUP)
-        obs.wait_tick(40, STARTUP)
-
+    with running_fleet(processes, free_port, sets, clock, 40) as (world, robots, obs):
         killed_at = time.monotonic()
         robots[victim].popen.kill()
         world.wait_event("world", "left", 10, robot=victim)
@@ -250,15 +258,7 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
     """SIGKILL the world: every robot says "world lost" within 1 s and sends no command;
     a new world on the same port runs the scenario with all four robots to the end."""
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", clock, *sets), "world")
-    wait_listening(free_port, STARTUP)
-    with Observer(free_port) as obs:
-        obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-                  for i in IDS}
-        obs.wait_event("start", STARTUP)
-        obs.wait_tick(30, STARTUP)
-
+    with running_fleet(processes, free_port, sets, clock, 30) as (world, robots, obs):
         killed_at = time.monotonic()
         world.popen.kill()
         noticed = {}
@@ -297,13 +297,7 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
 def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
     sets = ["--set", "scenario.duration=30", "--set", "runtime.on_world_lost=exit",
             *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
-    wait_listening(free_port, STARTUP)
-    with Observer(free_port) as obs:
-        obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-                  for i in IDS}
-        obs.wait_tick(30, STARTUP)
+    with running_fleet(processes, free_port, sets, "lockstep", 30) as (world, robots, obs):
         killed_at = time.monotonic()
         world.popen.kill()
         exited = {}

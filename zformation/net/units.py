@@ -36,17 +36,25 @@ def _split_unit(text: str, key: str, example: str) -> tuple[float, str]:
     return float(match.group(1)), match.group(2)
 
 
+def _quantity(value: object, key: str, units: dict[str, float], what: str, unit_kind: str,
+              example: str) -> float:
+    """A plain number (already in SI units) or a string with one of `units`, in SI units."""
+    amount = _number(value)
+    if amount is not None:
+        return amount
+    if not isinstance(value, str):
+        raise ConfigError(key, f"must be {what}, got {value!r}")
+    number, unit = _split_unit(value, key, example)
+    if unit not in units:
+        raise ConfigError(key, f"{value!r} needs a {unit_kind} unit ({', '.join(units)}), "
+                               f"e.g. {example!r}")
+    return number * units[unit]
+
+
 def parse_duration(value: object, key: str) -> float:
     """A non-negative, finite duration in seconds (see the module docstring for the forms)."""
-    seconds = _number(value)
-    if seconds is None:
-        if not isinstance(value, str):
-            raise ConfigError(key, f"must be a duration like '100ms' or seconds, got {value!r}")
-        amount, unit = _split_unit(value, key, "100ms")
-        if unit not in _SECONDS_PER:
-            known = ", ".join(_SECONDS_PER)
-            raise ConfigError(key, f"{value!r} needs a time unit ({known}), e.g. '100ms'")
-        seconds = amount * _SECONDS_PER[unit]
+    seconds = _quantity(value, key, _SECONDS_PER, "a duration like '100ms' or seconds", "time",
+                        "100ms")
     if not math.isfinite(seconds) or seconds < 0:
         raise ConfigError(key, f"must be a finite duration >= 0, got {value!r}")
     return seconds
@@ -71,14 +79,7 @@ def parse_probability(value: object, key: str) -> float:
 
 def parse_length(value: object, key: str) -> float:
     """A length >= 0 in metres (may be infinite), given as a number or as '50m' / '1.5km'."""
-    metres = _number(value)
-    if metres is None:
-        if not isinstance(value, str):
-            raise ConfigError(key, f"must be a length in metres, got {value!r}")
-        amount, unit = _split_unit(value, key, "50m")
-        if unit not in _METRES_PER:
-            raise ConfigError(key, f"{value!r} needs a length unit (m, km), e.g. '50m'")
-        metres = amount * _METRES_PER[unit]
+    metres = _quantity(value, key, _METRES_PER, "a length in metres", "length", "50m")
     if math.isnan(metres) or metres < 0:
         raise ConfigError(key, f"must be a length >= 0 in metres, got {value!r}")
     return metres
