@@ -6,7 +6,8 @@ stay flat while the fleet grows; all-to-all they would be N − 1.
 Reads each robot's last /links report (`delivered`: every state that reached it, from any
 cell it listens to) and compares it with the robots in its window (from the truth), and
 the launched run's truth with `zformation sim`'s.
-Usage: python bench/bench_scale.py [--sizes 16,64,256] [--seconds 5] [--out bench/results/scale.json]
+Usage: python bench/bench_scale.py [--sizes 16,64,256] [--seconds 5]
+       [--out bench/results/scale.json]
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def run(n: int, seconds: float) -> dict:
         launched, batch = read_run_log(f"{tmp}/launch.mcap"), read_run_log(f"{tmp}/batch.mcap")
     ticks = len(launched.ticks) - 1
     delivered = {}
-    for topic, items in launched.topic("/links"):
+    for _, items in launched.topic("/links"):
         for _, data in items[-1:]:
             try:
                 report = LinkReport.decode(data)

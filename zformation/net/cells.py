@@ -10,6 +10,7 @@ batch simulation all decide with these functions.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 Cell = tuple[int, int]
 
@@ -40,7 +41,7 @@ def subscription(x: float, y: float, side: float, margin: float) -> frozenset[Ce
                      for cy in range(lo[1] - 1, hi[1] + 2))
 
 
-def pose_cell(pose, offset: float, side: float) -> Cell:
+def pose_cell(pose: Sequence[float], offset: float, side: float) -> Cell:
     """The cell of a robot's offset point p = (x + l cos θ, y + l sin θ) (eq. 16): where
     it publishes its state. The world, the robots and the batch run all call this one."""
     x, y, theta = pose[0], pose[1], pose[2]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Set as AbstractSet
 
 import numpy as np
 
@@ -125,8 +126,8 @@ class Receiver:
     def forget(self, robot_id: int) -> None:
         self.latest.pop(robot_id, None)
 
-    def views(self, now: float, members: set[int] | None, ages: dict[int, float] | None = None
-              ) -> list[NeighbourView]:
+    def views(self, now: float, members: AbstractSet[int] | None,
+              ages: dict[int, float] | None = None) -> list[NeighbourView]:
         """Neighbour views for a command at `now`: latest state of each robot in `members`
         (all if None) no older than the neighbour timeout. `ages` overrides the age of a
         state (real time: from its sender's stamp); else age = now − its t."""

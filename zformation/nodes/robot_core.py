@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.robot import RobotController
+from zformation.control.robot import NeighbourView, RobotController
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
@@ -91,13 +91,13 @@ class RobotCore:
         shell may keep states undecoded in a ring and hand over the latest at a sense."""
         return self.realtime and self.receiver.perfect
 
-    def _subscription(self, pose) -> frozenset[cells.Cell]:
+    def _subscription(self, pose: Sequence[float]) -> frozenset[cells.Cell]:
         offset = self.config.control.offset
         return cells.subscription(pose[0] + offset * math.cos(pose[2]),
                                   pose[1] + offset * math.sin(pose[2]), self.side,
                                   self.config.runtime.cell_margin)
 
-    def cell_of_pose(self, pose) -> cells.Cell:
+    def cell_of_pose(self, pose: Sequence[float]) -> cells.Cell:
         return cells.pose_cell(pose, self.config.control.offset, self.side)
 
     # -- inputs -----------------------------------------------------------------------------
@@ -110,13 +110,16 @@ class RobotCore:
         if sense.id != self.id:
             self.rejected.add("id_mismatch")
             return []
-        policy_kind = RealTime if sense.clock == "realtime" else Lockstep
-        if not isinstance(self.policy, policy_kind):
-            self.policy = policy_kind(self)
-        out = self.policy.take_sense(sense)
-        return out if out is not None else self._new_tick(sense)
+        policy = self.policy
+        if sense.clock == "realtime" and not isinstance(policy, RealTime):
+            policy = self.policy = RealTime(self)
+        elif sense.clock == "lockstep" and not isinstance(policy, Lockstep):
+            policy = self.policy = Lockstep(self)
+        assert policy is not None  # for the type checker: both branches set one
+        out = policy.take_sense(sense)
+        return out if out is not None else self._new_tick(sense, policy)
 
-    def _new_tick(self, sense: Sense) -> list[Out]:
+    def _new_tick(self, sense: Sense, policy: Lockstep | RealTime) -> list[Out]:
         self.sense = sense
         self.cell = self.cell_of_pose(sense.pose)
         self.cells = self._subscription(sense.pose)
@@ -125,7 +128,7 @@ class RobotCore:
         self.own_state = State(self.id, sense.tick, sense.t, self.seq, sense.pose,
                                sense.obstacles, velocity, self.clock.wall()).encode()
         out = [Out("state", self.own_state, self.cell)]
-        self.policy.new_tick(sense)
+        policy.new_tick(sense)
         return out + self.try_command()
 
     def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None
@@ -220,10 +223,11 @@ class RobotCore:
 
     # -- output -----------------------------------------------------------------------------
     def try_command(self) -> list[Out]:
-        sense = self.sense
-        if sense is None or self.cmd_sent_for == sense.tick or not self.world_alive:
+        sense, policy = self.sense, self.policy
+        if (sense is None or policy is None or self.cmd_sent_for == sense.tick
+                or not self.world_alive):
             return []
-        views = self.policy.views()
+        views = policy.views(sense)
         if views is None:
             return []
         cmd = self.controller.step(np.array(sense.pose), sense.obstacles, views, sense.t)
@@ -310,13 +314,14 @@ class Lockstep:
 
     def _offer(self, state: State, payload: bytes, cell: cells.Cell) -> None:
         """A state of the current tick: used if its cell is in our window (as in batch)."""
-        core = self.core
-        self.arrived.setdefault(state.tick, set()).add(state.id)
-        if cells.hears(core.cell, cell):
-            core.receiver.offer(state, payload, state.t, np.array(core.sense.pose[:2]))
-
-    def views(self):
         core, sense = self.core, self.core.sense
+        self.arrived.setdefault(state.tick, set()).add(state.id)
+        if sense is not None and core.cell is not None and cells.hears(core.cell, cell):
+            core.receiver.offer(state, payload, state.t, np.array(sense.pose[:2]))
+
+    def views(self, sense: Sense) -> list[NeighbourView] | None:
+        """The neighbour views of this tick's command, or None while states are missing."""
+        core = self.core
         if not self.members <= self.arrived.get(sense.tick, set()):
             return None
         core.receiver.deliver(sense.t)
@@ -377,12 +382,13 @@ class RealTime:
         core.receiver.offer(state, payload, core.clock.monotonic(), own)
         return False  # real time commands at the sense, not at a state
 
-    def views(self):
+    def views(self, sense: Sense) -> list[NeighbourView]:
+        """What the links delivered by now, each state's age from its sender's stamp."""
         core = self.core
         core.receiver.deliver(core.clock.monotonic())
         wall = core.clock.wall()
         ages = {rid: max(0.0, wall - s.stamp) for rid, s in core.receiver.latest.items()}
-        return core.receiver.views(core.sense.t, None, ages)
+        return core.receiver.views(sense.t, None, ages)
 
     def timer(self) -> list[Out]:
         """Say so when a world still up sends no sense for runtime.world_timeout (hung, or

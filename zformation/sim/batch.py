@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.formation import desired_sigma_distances
 from zformation.control.laws import control_update, neighbour_edges, obstacle_push
 from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
@@ -26,7 +25,7 @@ from zformation.net.messages import Event, LinkReport, State, Truth, encode_obst
 from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import World
+from zformation.sim.world import Reading, World
 
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
 
@@ -51,7 +50,7 @@ class _Fleet:
         self.params = config.control.law_params()
         self.integral = np.zeros((n, 2))
         self.velocity = np.zeros((n, 2))
-        self.sigma_d = desired_sigma_distances(config)
+        self.sigma_d = config.desired_sigma_distances()
 
     def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float) -> np.ndarray:
         c = self.config.control
@@ -66,7 +65,7 @@ class _Fleet:
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
 
 
-def _robot_step(ctl: RobotController, receiver: Receiver, sense, states: list[State],
+def _robot_step(ctl: RobotController, receiver: Receiver, sense: Reading, states: list[State],
                 payloads: list[bytes], cells: list[Cell], own: Cell, t: float) -> np.ndarray:
     """One robot's tick as its process does it: offer what it hears (the states published
     in its cell window), deliver, command."""
@@ -92,8 +91,8 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
     events_key = keys.world_key(fleet_name, "events")
     # per-robot path when robots see different things (noise, links) or when asked
     per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
-    controllers = [RobotController(i, config) for i in ids] if per_robot else None
-    receivers = [Receiver(config, i) for i in ids] if per_robot else None
+    controllers = [RobotController(i, config) for i in ids] if per_robot else []
+    receivers = [Receiver(config, i) for i in ids] if per_robot else []
     fleet = None if per_robot else _Fleet(config)
     monitor = CollisionMonitor(config, world.obstacles)
     links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
@@ -107,15 +106,16 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
             if k == config.ticks:
                 break
             senses = world.sense()
+            velocity = (fleet.velocity if fleet is not None
+                        else np.array([ctl.velocity for ctl in controllers]))
             states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
-                            tuple((controllers[n].velocity if per_robot
-                                   else fleet.velocity[n]).tolist()), t)
+                            (float(velocity[n, 0]), float(velocity[n, 1])), t)
                       for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
             payloads = [state.encode() for state in states]
             cells = [pose_cell(s.pose, config.control.offset, side) for s in states]
             for rid, cell, payload in zip(ids, cells, payloads, strict=True):
                 log.write(keys.state_key(fleet_name, rid, cell), t_ns, payload)
-            if per_robot:
+            if fleet is None:
                 world.inputs = np.array([
                     _robot_step(ctl, receiver, s, states, payloads, cells, own, t)
                     for ctl, receiver, s, own in zip(controllers, receivers, senses, cells,
