@@ -123,14 +123,15 @@ def _sample(pids: dict[int, str], usage: dict[int, dict], stop: threading.Event)
 
 
 def launch(n: int, clock: str, duration: float, python: str = sys.executable,
-           spacing: float = 2.0) -> dict:
+           spacing: float = 2.0, sets: tuple[str, ...] = ()) -> dict:
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "bench.toml"
         config.write_text(scenario(n, duration, port, spacing))
         out = Path(tmp) / "run.mcap"
         proc = subprocess.Popen([python, "-m", "zformation", "launch", str(config),
-                                 "--out", str(out), "--clock", clock],
+                                 "--out", str(out), "--clock", clock,
+                                 *(arg for a in sets for arg in ("--set", a))],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         pids: dict[int, str] = {}
         usage: dict[int, dict] = {}
@@ -211,6 +212,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="real-time run length")
     parser.add_argument("--baseline", help="interpreter of the older code to run beside")
     parser.add_argument("--baseline-seconds", type=float, default=30.0)
+    parser.add_argument("--set", action="append", default=[], dest="sets",
+                        help="a --set for the current code's launches (a variant to compare)")
     args = parser.parse_args()
     load_at_start = os.getloadavg()
     pp = ping_pong()
@@ -226,8 +229,10 @@ def main() -> None:
     rows = []
     for clock, n, spacing in plan:
         for code, python, seconds in codes:  # old and new one after the other, per size
-            row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python, spacing)
-            row["code"] = code
+            sets = tuple(args.sets) if code == "current" else ()
+            row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python, spacing,
+                         sets)
+            row["code"], row["sets"] = code, list(sets)
             rows.append(row)
             print(describe(code, row, pp), flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),

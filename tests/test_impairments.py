@@ -78,8 +78,10 @@ def lockstep(processes, tmp_path: Path, name: str, overrides: list[str]) -> RunL
 
 
 def link_reports(log: RunLog) -> dict[str, list[dict]]:
-    """Every decoded /links report of the log, by topic, in log order."""
-    return {topic: [unpack(data) for _, data in items] for topic, items in log.topic("/links")}
+    """Every decoded /links report of the log, by topic, in log order; without `delivered`
+    (every state that reached the robot, re-sends included: those depend on timing)."""
+    return {topic: [{k: v for k, v in unpack(data).items() if k != "delivered"}
+                    for _, data in items] for topic, items in log.topic("/links")}
 
 
 def commands(log: RunLog) -> dict[tuple[int, int], tuple[float, float]]:

@@ -613,7 +613,7 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
             while not (ok or exited) and time.monotonic() < deadline:
                 ok = inbox.wait_for(lambda s: wanted <= {leaf_key(key) for key, _ in s}, 0.25)
                 exited = any(p.poll() is not None for p in procs.values())
-            got = inbox.keys()
+            got = {leaf_key(key) for key in inbox.keys()}
         if not ok:
             for log in logs.values():
                 log.flush()
@@ -622,7 +622,6 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
                 for name, proc in procs.items()
                 if proc.poll() is not None
             }
-            got = {leaf_key(key) for key in got}
             pytest.fail(f"missing keys {sorted(wanted - got)}; exited early: {early}")
     finally:
         for proc in procs.values():
