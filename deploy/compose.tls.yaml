@@ -64,7 +64,7 @@ services:
       - ./tls/fleet/robot-3.key:/etc/zformation/tls/node.key:ro
 
   world:
-    command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime",
+    command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime", "--expect-recorder",
               "--zenoh-config", "/etc/zformation/zenoh/client-tls.json5",
               "--mode", "client", "--connect", "tls/router:7447"]
     volumes:

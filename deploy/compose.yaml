@@ -70,7 +70,7 @@ services:
 
   world:
     <<: *zformation
-    command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime",
+    command: ["world", "/configs/paper_fig5.toml", "--clock", "realtime", "--expect-recorder",
               "--zenoh-config", "/etc/zformation/zenoh/world.json5",
               "--mode", "client", "--connect", "tcp/router:7447"]
     # Started last, so that the recorder and the robots are there from its first tick.

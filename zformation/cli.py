@@ -316,14 +316,14 @@ def cmd_impair(args: argparse.Namespace) -> int:
 
 def cmd_router(args: argparse.Namespace) -> int:
     from zformation.config import NetworkConfig
-    from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+    from zformation.net.zenoh_session import Bus, NetOptions, listen_endpoints, zenoh_config
     from zformation.nodes.common import say, stop_event
 
     options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
     stop = stop_event()
-    with Bus(zenoh_config(NetworkConfig(), options, "router")):
-        say("router", f"Zenoh router listening on "
-                      f"{', '.join(args.listen or NetworkConfig().world_listen)}")
+    config = zenoh_config(NetworkConfig(), options, "router")
+    with Bus(config):
+        say("router", f"Zenoh router listening on {', '.join(listen_endpoints(config))}")
         while not stop.wait(0.5):
             pass
     return 0

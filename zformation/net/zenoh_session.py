@@ -73,6 +73,23 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     return config
 
 
+def listen_endpoints(config: zenoh.Config) -> list[str]:
+    """The endpoints a session of `config` will listen on."""
+    return json.loads(config.get_json("listen/endpoints"))
+
+
+_logging = False
+
+
+def _log_from_env() -> None:
+    """Zenoh's own log on stderr when RUST_LOG asks for it (e.g. RUST_LOG=warn: why a TLS
+    link was refused); silent otherwise, as before."""
+    global _logging
+    if not _logging:
+        _logging = True
+        zenoh.try_init_log_from_env()
+
+
 Sink = Callable[[str, bytes], None]
 LivenessSink = Callable[[str, bool], None]
 
@@ -115,6 +132,7 @@ class Bus:
     """One Zenoh session of a node; a context manager that undeclares everything on exit."""
 
     def __init__(self, config: zenoh.Config):
+        _log_from_env()
         try:
             self._session = zenoh.open(config)
         except Exception as exc:
