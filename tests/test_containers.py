@@ -515,7 +515,7 @@ def test_tls_robot_container_cannot_publish_another_robots_command(tls_fleet,
     assert fleet.wait_exit(watcher, 30) == 0, fleet.logs(watcher)
     got = re.findall(r"^GOT (\S+) (.+)$", fleet.logs(watcher), re.M)
     own = [p for k, p in got if k == f"zf/{FLEET}/robot/1/cmd"]
-    assert len(own) >= 10, got  # the link, the router and the subscription work ...
+    assert own == [f"own {n}" for n in range(20)], got  # the link and the route work ...
     assert not [p for k, p in got if k != f"zf/{FLEET}/robot/1/cmd"], got  # ... and nothing else
     router_log = fleet.logs(fleet.container("router"))
     assert re.search(rf"CertCommonName\(robot-1\)\S* is unauthorized to Put \(ingress\) "

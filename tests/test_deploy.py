@@ -22,6 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 COMPOSE = DEPLOY / "compose.yaml"
 COMPOSE_TLS = DEPLOY / "compose.tls.yaml"
+COMPOSE_REMOTE = DEPLOY / "compose.remote.yaml"
 DOCKERFILE = DEPLOY / "Dockerfile"
 UNIT = DEPLOY / "systemd" / "zformation-robot@.service"
 ZENOH_DIR = DEPLOY / "zenoh"
@@ -136,7 +137,9 @@ def test_compose_clients_use_the_router(compose: dict) -> None:
             assert option_values(args, "--mode") == ["client"], name
         if args[0] == "robot":
             assert option_values(args, "--id") == [name.removeprefix("robot")], name
-    assert compose["services"]["world"]["command"][0] == "world"
+    world = compose["services"]["world"]["command"]
+    assert world[0] == "world"
+    assert "--expect-recorder" in world, "the log must have the run from its first tick"
 
 
 def test_compose_robots_are_the_config_robots(compose: dict) -> None:
@@ -209,6 +212,14 @@ def test_compose_tls_overlay(compose: dict, compose_tls: dict) -> None:
         }
         who = {"recorder": "recorder", "world": "world"}.get(name, f"robot-{name[5:]}")
         assert certs == {"ca.crt": "ca.crt", "node.crt": f"{who}.crt", "node.key": f"{who}.key"}
+
+
+def test_compose_remote_overlay_publishes_the_router_port(compose: dict) -> None:
+    remote = load_yaml(COMPOSE_REMOTE)
+    assert set(remote["services"]) == {"router"}
+    (published,) = remote["services"]["router"]["ports"]
+    assert published.rsplit(":", 1)[1] == "7447"  # the port router.json5 listens on
+    assert "7447" in compose["services"]["router"]["command"][-1]
 
 
 # ------------------------------------------------------------------------ Dockerfile
