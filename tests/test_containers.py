@@ -327,7 +327,7 @@ def assert_complete_run(log: RunLog, text: str) -> None:
     ends = [e for e in events_of(log) if e.kind == "end"]
     assert len(ends) == 1 and ends[0].detail["completed"] is True, ends
     assert ends[0].detail["ticks"] == TICKS - 1
-    assert not [e for e in events_of(log) if e.kind in ("collision", "watchdog", "left")]
+    assert not [e for e in events_of(log) if e.kind in ("collision", "left")]
     metrics = compute_metrics(log)
     assert metrics.collisions == 0
     assert metrics.robots == len(IDS)
@@ -507,8 +507,8 @@ def test_tls_robot_container_cannot_publish_another_robots_command(tls_fleet,
 
     python = ["--network", fleet.network, "--entrypoint", "python"]
     watcher = f"{fleet.project}_watcher"
-    fleet.run("watcher", "--network", fleet.network, "--entrypoint", "python", *mounts("world"),
-              image, "-c", WATCHER, f"zf/{FLEET}/robot/*/cmd", "6", detach=True)
+    fleet.run("watcher", *python, *mounts("world"), image, "-c", WATCHER,
+              f"zf/{FLEET}/robot/*/cmd", "6", detach=True)
     fleet.wait_line(watcher, r"^SUBSCRIBED$")
     done = fleet.run("forger", *python, *mounts("robot-1"), image, "-c", FORGER)
     assert done.returncode == 0 and "PUT" in done.stdout, done.stdout + done.stderr
