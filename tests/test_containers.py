@@ -8,11 +8,17 @@ certificates that deploy/tls/make_certs.sh issued into a temporary directory. Wh
 shown:
 
 * the compose fleet (router, recorder, world, robots 0-3: seven containers on a bridge
-  network) runs to the end; the MCAP taken out of the `runs` volume has every robot and
-  every tick, no collision, nothing lost (recorder received = written = what the world
-  and the robots say they sent), and ends in the formation of a real-time ``zformation
-  launch`` run of the same config on this host, within 0.1 m;
-* the same over mutual TLS with access control (compose.tls.yaml); then, against that
+  network) runs to the end in real time, as shipped: the MCAP taken out of the `runs`
+  volume has every robot and every tick, no collision, and nothing lost (recorder
+  received = written = what the world and the robots say they sent);
+* the same fleet in lockstep (the world's ``--clock`` changed by the overlay) computes the
+  batch run of the same config at every tick (1e-6 m), so its final formation and goal are
+  those of a ``zformation launch`` run (a lockstep launch is the batch run:
+  tests/test_runtime.py); a real-time run's final poses depend on the machine's load
+  (on a loaded machine, several tenths of a metre from another real-time run), so they
+  are not compared;
+* the same over mutual TLS with access control (compose.tls.yaml, in lockstep: a message
+  the ACL wrongly denied would stall it or change the trajectory); then, against that
   fleet's router, a container whose certificate is of another CA, and one with none,
   cannot join, and robot 1's container cannot put robot 2's command: each refusal is read
   in the logs (the TLS alert, the router's ACL verdict), not inferred from a timeout;
@@ -46,7 +52,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from fleet import FIG5, FLEET, IDS, events_of, net_set, zf
+from fleet import FLEET, IDS, batch_log, events_of
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.runlog import RunLog, read_run_log
@@ -64,7 +70,8 @@ CONTAINER_USER = "10001"  # the image's zformation user, who must read the keys
 
 DURATION = 15.0  # s of real time per fleet run (the shipped config runs 60 s)
 TICKS = int(DURATION * 20) + 1  # control.rate 20 Hz: ticks 0..300
-TOLERANCE = 0.1  # m between the compose run's and the launch run's final poses
+TOLERANCE = 0.1  # m: the issue's bound on final formation and goal
+LOCKSTEP_TOLERANCE = 1e-6  # m at every tick: a lockstep run is the batch run
 RUN_TIMEOUT = 120.0  # s for a fleet to finish its run
 LOG_TIMEOUT = 30.0  # s for a container to print an expected line
 # Zenoh's log in the router: warnings (refused TLS links) and each ACL verdict.
@@ -152,13 +159,17 @@ def load_yaml(path: Path) -> dict:
         return yaml.safe_load(f)
 
 
-def short_run(*files: Path) -> dict[str, dict]:
-    """Overlay: every service's command (as the files merge) plus --set scenario.duration."""
+def short_run(*files: Path, clock: str | None = None) -> dict[str, dict]:
+    """Overlay: every service's command (as the files merge) plus --set scenario.duration,
+    and the world's clock changed if asked."""
     commands: dict[str, list[str]] = {}
     for path in files:
         for name, service in load_yaml(path)["services"].items():
             if "command" in service:
-                commands[name] = service["command"]
+                commands[name] = list(service["command"])
+    if clock is not None:
+        world = commands["world"]
+        world[world.index("--clock") + 1] = clock
     return {name: {"command": [*cmd, "--set", f"scenario.duration={DURATION:g}"]}
             for name, cmd in commands.items() if cmd[0] != "router"}
 
@@ -338,34 +349,35 @@ def assert_complete_run(log: RunLog, text: str) -> None:
     assert json.loads(counts["rejected"]) == {}
 
 
-def assert_same_formation(log: RunLog, reference: RunLog) -> None:
-    """The final formation (every robot's position) and the goal distance of `reference`."""
-    gap = np.linalg.norm(log.poses[-1, :, :2] - reference.poses[-1, :, :2], axis=1)
-    assert gap.max() <= TOLERANCE, f"final positions differ by {gap.round(3)} m"
-    run, ref = compute_metrics(log), compute_metrics(reference)
+def assert_batch_run(log: RunLog, batch: RunLog) -> None:
+    """The trajectory of the batch run at every tick, hence its final formation and goal.
+    A lockstep run computes the batch run whatever the load (tests/test_runtime.py shows
+    it of `zformation launch --clock lockstep`): the reference of the issue's 'launch run
+    of the same config', exactly, where a real-time run depends on the machine's load."""
+    np.testing.assert_array_equal(log.ticks, batch.ticks)
+    gap = np.abs(log.poses[..., :2] - batch.poses[..., :2])
+    worst = np.unravel_index(np.argmax(gap), gap.shape)
+    assert gap.max() <= LOCKSTEP_TOLERANCE, (
+        f"differs from batch by {gap.max():.3g} m at tick {log.ticks[worst[0]]}, "
+        f"robot {log.ids[worst[1]]}")
+    run, ref = compute_metrics(log), compute_metrics(batch)
     for pair, d in ref.final_distances.items():
         assert abs(run.final_distances[pair] - d) <= TOLERANCE, (pair, run.final_distances, d)
-    assert abs(run.barycenter_error - ref.barycenter_error) <= TOLERANCE, (
-        run.barycenter_error, ref.barycenter_error)
+    assert abs(run.barycenter_error - ref.barycenter_error) <= TOLERANCE
 
 
 @pytest.fixture(scope="module")
-def launch_run(image: str, tmp_path_factory: pytest.TempPathFactory) -> RunLog:
-    """The same config and duration as `zformation launch` in real time on this host."""
-    work = tmp_path_factory.mktemp("launch")
-    out = work / "launch.mcap"
-    done = subprocess.run(zf("launch", FIG5, "--clock", "realtime", "--out", out,
-                             "--set", f"scenario.duration={DURATION:g}", *net_set(free_port())),
-                          capture_output=True, text=True, timeout=RUN_TIMEOUT, cwd=work)
-    assert done.returncode == 0, done.stderr[-3000:]
-    return read_run_log(out)
+def batch_run(tmp_path_factory: pytest.TempPathFactory) -> RunLog:
+    """`zformation sim` of the same config and duration."""
+    return batch_log(tmp_path_factory.mktemp("batch"),
+                     ["--set", f"scenario.duration={DURATION:g}"])
 
 
 # ------------------------------------------------------------------------------- tests
 
 
-def test_compose_fleet_records_the_launch_run(image: str, launch_run: RunLog,
-                                              tmp_path: Path) -> None:
+def test_compose_fleet_runs_in_real_time_and_loses_nothing(image: str, tmp_path: Path) -> None:
+    """compose.yaml as shipped (real-time clock), only shorter."""
     with fleet_of(tmp_path, [COMPOSE], merge(short_run(COMPOSE))) as fleet:
         fleet.up()
         names = podman("ps", "--format", "{{.Names}}", "--filter",
@@ -375,7 +387,18 @@ def test_compose_fleet_records_the_launch_run(image: str, launch_run: RunLog,
         router = fleet.container("router")
         assert podman("inspect", "-f", "{{.State.Running}}", router).stdout.strip() == "true"
     assert_complete_run(log, text)
-    assert_same_formation(log, launch_run)
+    assert "realtime run of 15 s" in text
+
+
+def test_compose_fleet_in_lockstep_computes_the_batch_run(image: str, batch_run: RunLog,
+                                                          tmp_path: Path) -> None:
+    overlay = merge(short_run(COMPOSE, clock="lockstep"))
+    with fleet_of(tmp_path, [COMPOSE], overlay) as fleet:
+        fleet.up()
+        log, text = finish(fleet, tmp_path / "lockstep.mcap")
+    assert "lockstep run of 15 s" in text
+    assert_complete_run(log, text)
+    assert_batch_run(log, batch_run)
 
 
 @pytest.fixture(scope="module")
@@ -384,7 +407,7 @@ def tls_fleet(image: str, tmp_path_factory: pytest.TempPathFactory):
     still up, serves the negative checks. Yields (fleet, run log, logs, certificates)."""
     work = tmp_path_factory.mktemp("tls")
     certs = make_certs(work / "fleet", *IDS)
-    overlay = merge(short_run(COMPOSE, COMPOSE_TLS), tls_mounts(certs),
+    overlay = merge(short_run(COMPOSE, COMPOSE_TLS, clock="lockstep"), tls_mounts(certs),
                     {"router": {"environment": {"RUST_LOG": ROUTER_LOG}}})
     with fleet_of(work, [COMPOSE, COMPOSE_TLS], overlay) as fleet:
         fleet.up()
@@ -392,10 +415,12 @@ def tls_fleet(image: str, tmp_path_factory: pytest.TempPathFactory):
         yield fleet, log, text, certs
 
 
-def test_tls_compose_fleet_records_the_launch_run(tls_fleet, launch_run: RunLog) -> None:
+def test_tls_compose_fleet_computes_the_batch_run(tls_fleet, batch_run: RunLog) -> None:
+    """Over mutual TLS with the ACL, in lockstep: a message the ACL wrongly denied would
+    stall the run or change the trajectory."""
     fleet, log, text, _ = tls_fleet
     assert_complete_run(log, text)
-    assert_same_formation(log, launch_run)
+    assert_batch_run(log, batch_run)
     router_log = fleet.logs(fleet.container("router"))
     assert "listening on tls/0.0.0.0:7447" in router_log
     # The ACL saw each role's certificate put its own keys.
