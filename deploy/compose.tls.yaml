@@ -2,7 +2,8 @@
 #
 #   deploy/tls/make_certs.sh deploy/tls/fleet router 0 1 2 3   # once; fleet/ is git-ignored
 #   sudo chown -R 10001 deploy/tls/fleet                       # the containers' user reads the keys
-#   docker compose -f deploy/compose.yaml -f deploy/compose.tls.yaml up --build
+#   docker compose -f deploy/compose.yaml -f deploy/compose.tls.yaml up -d --build
+#   (then wait recorder, cp, down -v, with both -f, as in compose.yaml)
 #
 # Each container gets the CA and only its own certificate, as node.crt/node.key; the
 # router grants rights by the certificate's common name. The router certificate must name

@@ -1,8 +1,11 @@
 # The whole fleet on one Docker host, one container per process, over a Zenoh router:
 #
-#   docker compose -f deploy/compose.yaml up --build          # Ctrl-C stops it cleanly
-#   docker compose -f deploy/compose.yaml run --rm --no-deps --entrypoint sh recorder \
-#       -c 'ls -l /data'                                       # the recorded MCAP
+#   docker compose -f deploy/compose.yaml up -d --build       # the fleet, in the background
+#   docker compose -f deploy/compose.yaml wait recorder       # returns when the run is over
+#   docker compose -f deploy/compose.yaml cp recorder:/data/paper_fig5.mcap .
+#   docker compose -f deploy/compose.yaml down -v             # the router stays up until then
+#
+# (podman-compose: the same, with `podman wait` / `podman cp` on zformation_recorder_1.)
 #
 # With mutual TLS and access control: add -f deploy/compose.tls.yaml (see README.md).
 # Paths here are relative to this file (deploy/); the build context is the repository.
