@@ -11,8 +11,16 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
+# The dependencies first, in a layer of their own (read from pyproject.toml): a change of
+# the sources then rebuilds the layers below only, in seconds.
+COPY pyproject.toml /src/pyproject.toml
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('/src/pyproject.toml', 'rb'))['project']['dependencies']))" \
+        > /tmp/requirements.txt \
+ && pip install -r /tmp/requirements.txt \
+ && rm /tmp/requirements.txt
+
 COPY . /src
-RUN pip install /src \
+RUN pip install --no-deps /src \
  && mkdir -p /configs /data /etc/zformation/zenoh /etc/zformation/tls \
  && cp -r /src/configs/. /configs/ \
  && cp -r /src/deploy/zenoh/. /etc/zformation/zenoh/ \

@@ -143,11 +143,15 @@ def image() -> str:
     reason = _why_no_podman()
     if reason:
         pytest.skip(reason)
+    before = podman("image", "inspect", "--format", "{{.Id}}", IMAGE, check=False).stdout.strip()
     done = podman("build", "--network", "host", *build_args(), "-f", str(DEPLOY / "Dockerfile"),
                   "-t", IMAGE, str(REPO), timeout=600, check=False)
     assert done.returncode == 0, (
         "podman build failed (no python:3.11-slim and no registry? run "
         f"../shared/containers/setup.sh):\n{done.stdout[-3000:]}{done.stderr[-3000:]}")
+    after = podman("image", "inspect", "--format", "{{.Id}}", IMAGE).stdout.strip()
+    if before and before != after:  # the image this build replaced: no run after run pile-up
+        podman("rmi", before, check=False)
     return IMAGE
 
 

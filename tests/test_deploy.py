@@ -241,7 +241,7 @@ def test_dockerfile() -> None:
     assert instructions[0] == ("FROM", "python:3.11-slim")
     assert ("COPY", ". /src") in instructions
     runs = " ".join(rest for word, rest in instructions if word == "RUN")
-    assert "pip install /src" in runs
+    assert re.search(r"pip install (--no-deps )?/src", runs)
     entrypoints = [rest for word, rest in instructions if word == "ENTRYPOINT"]
     assert len(entrypoints) == 1 and json.loads(entrypoints[0]) == ["zformation"]
     assert (REPO / "pyproject.toml").exists(), "pip install /src needs the project at the root"
