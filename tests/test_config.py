@@ -67,7 +67,8 @@ def without_robots() -> str:
 
 # (case id, config text or None for "no file", extra CLI args, key that the error must name)
 BROKEN = [
-    ("missing-section", BASE.replace("[world]\nrate = 100.0\n", ""), [], "world"),
+    ("viewer-rate-above-control", BASE, ["--set", "viewer.rate=50"], "viewer.rate"),
+    ("viewer-enabled-not-bool", BASE, ["--set", "viewer.enabled=1"], "viewer.enabled"),
     ("unknown-key", edit("rate = 20.0", "rate = 20.0\nkq = 0.2"), [], "control.kq"),
     ("unknown-section", BASE + "\n[controll]\nkp = 0.2\n", [], "controll"),
     ("wrong-type", edit("rate = 20.0", 'rate = 20.0\nkp = "fast"'), [], "control.kp"),
@@ -136,6 +137,16 @@ def test_broken_config_is_one_line_and_status_2(tmp_path, text, extra, key):
         after_file = line.split(str(path), 1)[1]
         assert f" {key}: " in after_file, line
     assert not out.exists()
+
+
+def test_sections_left_out_take_their_defaults():
+    """Every key of [scenario], [control], [world], [viewer] has a default: a config of
+    robots alone is the paper's Table I."""
+    config = parse_config({"robots": [{"id": 0, "pose": [0.0, 0.0, 0.0]}]})
+    assert config.world.rate == 100.0 and config.control.kp == 0.2
+    assert config.scenario.name == "paper" and config.viewer.enabled
+    without_world = tomllib.loads(BASE.replace("[world]\nrate = 100.0\n", ""))
+    assert parse_config(without_world).world.robot_radius == 0.3
 
 
 def test_without_robots_is_otherwise_valid():

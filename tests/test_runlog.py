@@ -81,8 +81,11 @@ def test_topics_and_message_counts(run_file):
     assert counts["zf/paper/world/obstacles"] == 1
     for rid in range(4):
         assert counts[f"zf/paper/robot/{rid}/state"] == 100
-    assert all(topic.startswith("zf/paper/") for topic in counts)
-    assert {encoding for _, encoding, *_ in messages} == {"msgpack"}
+    raw = [m for m in messages if m[0].startswith("zf/paper/")]
+    assert {encoding for _, encoding, *_ in raw} == {"msgpack"}
+    others = [m for m in messages if not m[0].startswith("zf/paper/")]  # tests/test_viewer.py
+    assert others and all(topic.startswith(("/viz/", "/plot/")) and encoding == "json"
+                          for topic, encoding, *_ in others)
 
 
 def test_config_metadata_is_the_resolved_config(run_file, config):

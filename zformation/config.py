@@ -22,7 +22,7 @@ from zformation.errors import ConfigError
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation")
+            "runtime", "links", "formation", "viewer")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -121,6 +121,17 @@ class FormationConfig:
 
 
 @dataclass(frozen=True)
+class ViewerConfig:
+    """The Foxglove/PlotJuggler channels of the run log (zformation/viz/viewer.py)."""
+
+    enabled: bool = True
+    rate: float | None = None  # Hz of /viz/tf and /plot/*: None = every control tick
+    scene_rate: float = 2.0  # Hz of /viz/scene (neighbour graph, trails)
+    trail: float = 10.0  # s of trail behind each robot
+    max_edges: int = 1000  # neighbour-graph lines and plotted pairs, at most
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: ScenarioConfig
     control: ControlConfig
@@ -131,6 +142,7 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     links: LinksConfig = field(default_factory=lambda: parse_links(None))
     formation: FormationConfig = field(default_factory=FormationConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -157,6 +169,7 @@ class Config:
             "network": _drop_none(asdict(self.network)),
             "runtime": asdict(self.runtime),
             "links": _links_to_dict(self.links),
+            "viewer": _drop_none(asdict(self.viewer)),
         }
         if self.formation.shape is not None or self.formation.offsets:
             out["formation"] = _drop_none(asdict(self.formation))
@@ -473,6 +486,21 @@ def _runtime(raw: dict) -> RuntimeConfig:
     return out
 
 
+def _viewer(raw: dict, control_rate: float) -> ViewerConfig:
+    t = _Table(raw, "viewer")
+    enabled = t.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ConfigError("viewer.enabled", f"must be true or false, got {_show(enabled)}")
+    out = ViewerConfig(
+        enabled=enabled,
+        rate=t.number("rate", None, low=0.0, high=control_rate, low_open=True),
+        scene_rate=t.number("scene_rate", 2.0, low=0.0, high=control_rate, low_open=True),
+        trail=t.number("trail", 10.0, low=0.0),
+        max_edges=t.integer("max_edges", 1000, low=0))
+    t.done()
+    return out
+
+
 def _formation(raw: dict) -> FormationConfig:
     from zformation.control.formation import SHAPES
 
@@ -496,12 +524,9 @@ def parse_config(raw: dict) -> Config:
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
         raise ConfigError(unknown[0], "unknown section")
-    for name in ("scenario", "control", "world"):
-        if name not in raw:
-            raise ConfigError(name, f"missing section [{name}]")
-    scenario = _scenario(raw["scenario"])
-    control = _control(raw["control"])
-    world = _world(raw["world"], control.rate)
+    scenario = _scenario(raw.get("scenario", {}))  # a section left out: all its defaults
+    control = _control(raw.get("control", {}))
+    world = _world(raw.get("world", {}), control.rate)
     if "robots" in raw and "fleet" in raw:
         raise ConfigError("fleet", "give either [[robots]] or [fleet], not both")
     if "fleet" in raw:
@@ -517,7 +542,8 @@ def parse_config(raw: dict) -> Config:
         network=_network(raw.get("network", {})),
         runtime=_runtime(raw.get("runtime", {})),
         links=parse_links(raw.get("links")),
-        formation=formation)
+        formation=formation,
+        viewer=_viewer(raw.get("viewer", {}), control.rate))
     if formation.shape is not None or formation.offsets:
         from zformation.control.formation import validate_template
 

@@ -1,6 +1,8 @@
 """The MCAP run log: one channel per Zenoh key, msgpack payloads, the config as metadata.
 
-The only module that imports mcap. Writing is chunked and zstd-compressed; reading is
+Beside them, the viewer channels (zformation/viz/viewer.py): JSON messages with a
+``jsonschema`` schema record each, which Foxglove and PlotJuggler open; ``read_raw`` and
+the analysis read only the msgpack ones. The only module that imports mcap. Writing is chunked and zstd-compressed; reading is
 sequential and tolerant, so a file cut short by a crash still yields every complete
 chunk (``RunLog.truncated`` says so).
 """
@@ -26,6 +28,7 @@ from zformation.net.messages import MessageError, Truth, decode_obstacles, unpac
 CONFIG_METADATA = "zformation.config"
 LIBRARY = "zformation"
 ENCODING = "msgpack"
+VIEWER_ENCODING, SCHEMA_ENCODING = "json", "jsonschema"
 
 
 class RunLogWriter:
@@ -41,7 +44,9 @@ class RunLogWriter:
         self._writer.add_metadata(CONFIG_METADATA, {"json": config_json})
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
-        self.written = 0
+        self._schemas: dict[str, int] = {}
+        self.written = 0  # raw (msgpack) messages
+        self.derived = 0  # viewer (json) messages
         self._closed = False
 
     def channel(self, topic: str) -> int:
@@ -49,6 +54,22 @@ class RunLogWriter:
             self._channels[topic] = self._writer.register_channel(topic, ENCODING, 0)
             self._sequence[topic] = 0
         return self._channels[topic]
+
+    def write_json(self, topic: str, schema_name: str, schema: bytes, log_time_ns: int,
+                   data: bytes) -> None:
+        """A viewer message: JSON on a channel whose schema record is `schema` (JSON Schema
+        text named `schema_name`), registered on first use."""
+        if topic not in self._channels:
+            if schema_name not in self._schemas:
+                self._schemas[schema_name] = self._writer.register_schema(
+                    schema_name, SCHEMA_ENCODING, schema)
+            self._channels[topic] = self._writer.register_channel(
+                topic, VIEWER_ENCODING, self._schemas[schema_name])
+            self._sequence[topic] = 0
+        self._sequence[topic] += 1
+        self._writer.add_message(self._channels[topic], log_time_ns, data, log_time_ns,
+                                 self._sequence[topic])
+        self.derived += 1
 
     def write(self, topic: str, log_time_ns: int, data: bytes,
               publish_time_ns: int | None = None) -> None:
@@ -89,7 +110,7 @@ class RawLog:
 
 
 def read_raw(path: str | Path) -> RawLog:
-    """All messages (log_time_ns, payload) by topic, tolerating a truncated tail."""
+    """All raw messages (log_time_ns, payload) by topic, tolerating a truncated tail."""
     path = Path(path)
     if not path.is_file():
         raise RunLogError(f"{path}: no such file")
@@ -102,7 +123,8 @@ def read_raw(path: str | Path) -> RawLog:
             for record in records:
                 first = False
                 if isinstance(record, Channel):
-                    topics[record.id] = record.topic
+                    if record.message_encoding == ENCODING:  # not the viewer's
+                        topics[record.id] = record.topic
                 elif isinstance(record, Message):
                     topic = topics.get(record.channel_id)
                     if topic is not None:

@@ -7,7 +7,8 @@ second; SIGINT/SIGTERM, or the world's "end" event once the world and every robo
 left (their liveliness tokens gone, at most END_GRACE later), finalise the file. A node
 about to leave queries zf/<fleet>/recorder/sync, and the recorder answers once it has
 taken what came before the query. Received and written counts are printed and stored as
-metadata ``zformation.recorder``.
+metadata ``zformation.recorder``. Beside the raw channels it writes the viewer channels
+(zformation/viz/viewer.py) derived from the truth, obstacles, events and link reports.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from zformation.net.messages import (
 from zformation.net.zenoh_session import Bus
 from zformation.nodes.common import Deadline, Inbox, Rejections, say
 from zformation.runlog import RunLogWriter
+from zformation.viz.viewer import Viewer, write_log
 
 FLUSH_EVERY = 1.0  # s
 FIFO_CAPACITY = 1 << 16  # messages waiting inside Zenoh; beyond, their publishers block
@@ -53,6 +55,7 @@ class RecorderNode:
         self.received = 0
         self.rejected = Rejections()  # malformed messages: still written, as they came
         self.others: set[str] = set()  # liveliness keys of the world and robots still up
+        self.viewer = Viewer(config) if config.viewer.enabled else None
 
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
@@ -83,6 +86,7 @@ class RecorderNode:
                 self._take(log, key, payload)
             log.add_metadata("zformation.recorder", {
                 "received": str(self.received), "written": str(log.written),
+                "viewer": str(log.derived),
                 "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})
             written = log.written
         say("recorder", f"received {self.received} messages, wrote {written} to {self.out}; "
@@ -92,7 +96,10 @@ class RecorderNode:
     def _take(self, log: RunLogWriter, key: str, payload: bytes) -> None:
         """Write what came, as it came; count what does not decode as its key says."""
         self.received += 1
-        log.write(key, time.time_ns(), payload)
+        now = time.time_ns()
+        log.write(key, now, payload)
+        if self.viewer:
+            write_log(log, self.viewer.take(key, now, payload))
         decode = DECODERS.get(key.rsplit("/", 1)[-1])
         if decode is None:
             self.rejected.add("unknown_key")

@@ -25,6 +25,7 @@ from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import World
+from zformation.viz.viewer import Viewer, write_log
 
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
 
@@ -93,12 +94,18 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
     monitor = CollisionMonitor(config, world.obstacles)
     links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
     report_every = max(1, int(round(config.control.rate)))
+    viewer = Viewer(config) if config.viewer.enabled else None
     with RunLogWriter(out, config.to_json(), chunk_size=chunk_size) as log:
         log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
+        if viewer:
+            write_log(log, viewer.set_obstacles(config.obstacles, 0))
         for k in range(config.ticks + 1):
             t = k * dt
             t_ns = seconds_to_ns(t)
-            log.write(truth_key, t_ns, Truth(k, t, ids, tuple(map(tuple, world.poses))).encode())
+            truth = Truth(k, t, ids, tuple(map(tuple, world.poses)))
+            log.write(truth_key, t_ns, truth.encode())
+            if viewer:
+                write_log(log, viewer.truth(truth, t_ns))
             if k == config.ticks:
                 break
             senses = world.sense()
@@ -115,19 +122,33 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
                     for ctl, receiver, s in zip(controllers, receivers, senses, strict=True)])
                 for key, receiver in zip(links_keys, receivers, strict=True):
                     if report_due(k, receiver.id, report_every):
-                        log.write(key, t_ns, LinkReport(receiver.id, t,
-                                                        receiver.diagnostics()).encode())
+                        _report(log, viewer, key, t_ns,
+                                LinkReport(receiver.id, t, receiver.diagnostics()))
             else:
                 poses = np.array([s.pose for s in senses])
                 world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
                                           world, t)
             path = world.advance(dt, config.substeps)
             for event in monitor.check(path, t + dt):
-                log.write(events_key, seconds_to_ns(event.t), event.encode())
+                _event(log, viewer, events_key, event)
         for key, receiver in zip(links_keys, receivers, strict=True) if per_robot else ():
             if not report_due(config.ticks - 1, receiver.id, report_every):  # a final one
                 last = (config.ticks - 1) * dt  # at the last tick, as the robots send it
-                log.write(key, seconds_to_ns(last),
-                          LinkReport(receiver.id, last, receiver.diagnostics()).encode())
-        log.write(events_key, t_ns, Event(t, "end", None, {"ticks": config.ticks}).encode())
+                _report(log, viewer, key, seconds_to_ns(last),
+                        LinkReport(receiver.id, last, receiver.diagnostics()))
+        _event(log, viewer, events_key, Event(t, "end", None, {"ticks": config.ticks}))
     return BatchResult(Path(out), config.ticks, monitor.count)
+
+
+def _event(log: RunLogWriter, viewer: Viewer | None, key: str, event: Event) -> None:
+    t_ns = seconds_to_ns(event.t)
+    log.write(key, t_ns, event.encode())
+    if viewer:
+        write_log(log, [viewer.event(event, t_ns)])
+
+
+def _report(log: RunLogWriter, viewer: Viewer | None, key: str, t_ns: int,
+            report: LinkReport) -> None:
+    log.write(key, t_ns, report.encode())
+    if viewer:
+        write_log(log, [viewer.links(report, t_ns)])

@@ -1,0 +1,288 @@
+"""The viewer channels: what Foxglove and PlotJuggler show of a run, from its raw messages.
+
+``Viewer.take(key, log_time_ns, payload)`` turns a raw wire message (truth, obstacles,
+events, link reports) into viewer messages, each ``Out(topic, schema, log_time_ns, data)``
+with ``data`` the JSON bytes of a message of the official Foxglove schema (or of the
+project's plot schemas) named ``schema``. The batch simulation, the recorder and the live
+view (``zformation view``) all go through here, so the three show the same thing. A
+derived message takes its raw message's log time, also as its own ``timestamp``.
+
+Topics, and when each is written (see the README's run-log section):
+``/viz/tf`` one transform world → robot_<id> per robot, every `rate` tick;
+``/viz/robots`` the bodies (radius, heading arrow, offset point l, id), frame-locked to
+their transforms, once and when the fleet changes; ``/viz/world`` obstacles, goal and
+waypoints, once and when the goal moves; ``/viz/scene`` the neighbour graph (pairs closer
+than c, coloured by |d_ij − d*_ij|, the `max_edges` shortest) and trails, at `scene_rate`;
+``/viz/log`` events; ``/plot/inter_distances``, ``/plot/formation`` at `rate`;
+``/plot/links/robot_<i>`` each link report of robot i.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+
+import numpy as np
+
+from zformation.analysis.metrics import judged_pairs
+from zformation.config import Config
+from zformation.control.formation import desired_distances, offsets_for
+from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
+from zformation.net.messages import Event, LinkReport, MessageError, Truth, decode_obstacles
+from zformation.sim.collisions import close_pairs
+from zformation.viz import foxglove as fg
+
+TRANSFORMS, SCENE, LOG = "foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log"
+INTER_DISTANCES, FORMATION, LINK_STATS = ("zformation.InterDistances", "zformation.Formation",
+                                          "zformation.LinkStats")
+TRAIL_POINTS = 8192  # trail points per scene message for the whole fleet, at most
+PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
+           (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5),
+           (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))  # matplotlib's tab10
+OBSTACLE = (0.45, 0.45, 0.5, 0.8)
+GOAL = (0.1, 0.8, 0.2, 0.9)
+WAYPOINT = (0.1, 0.6, 0.9, 0.8)
+LINK_COUNTS = ("received", "dropped", "duplicated", "reordered", "corrupted")
+LINK_TIMES = ("delay_mean", "delay_std", "age_mean", "age_p95", "age_max")
+
+
+@cache
+def schema(name: str) -> bytes:
+    """The JSON schema `name` as vendored in zformation/viz/schemas (bytes as published)."""
+    return resources.files("zformation.viz").joinpath(f"schemas/{name}.json").read_bytes()
+
+
+@dataclass(frozen=True)
+class Out:
+    topic: str
+    schema: str
+    log_time: int  # ns
+    data: bytes
+
+
+def write_log(log, outs: list[Out]) -> None:
+    """Write viewer messages to a ``RunLogWriter``."""
+    for o in outs:
+        log.write_json(o.topic, o.schema, schema(o.schema), o.log_time, o.data)
+
+
+def _json(obj: dict) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _stride(control_rate: float, rate: float | None) -> int:
+    """Every how many control ticks a channel at `rate` Hz is written (1: every tick)."""
+    return 1 if rate is None else max(1, int(round(control_rate / rate)))
+
+
+def _rgba(rid: int, alpha: float = 1.0) -> fg.Color:
+    return (*PALETTE[rid % len(PALETTE)], alpha)
+
+
+def error_colour(error: float, desired: float) -> fg.Color:
+    """Green on the desired distance, yellow at 12.5 % off, red from 25 % off."""
+    s = min(1.0, error / (0.25 * desired)) if desired > 0 else 1.0
+    return (min(1.0, 2.0 * s), min(1.0, 2.0 * (1.0 - s)), 0.0, 1.0)
+
+
+class Viewer:
+    """The viewer state of one run: the trails, what has been drawn, the reference shape."""
+
+    def __init__(self, config: Config):
+        self.config = config
+        v, c = config.viewer, config.control
+        self.fleet = config.scenario.name
+        self.columns = {rid: n for n, rid in enumerate(config.ids)}
+        self.tf_stride = _stride(c.rate, v.rate)
+        self.scene_stride = _stride(c.rate, v.scene_rate)
+        initial = np.array([r.pose[:2] for r in config.robots])
+        self.pairs = judged_pairs(config, initial)[:v.max_edges]
+        self.names = [f"d_{config.ids[i]}_{config.ids[j]}" for i, j in self.pairs]
+        self.d_star = desired_distances(config)
+        template = offsets_for(config) is not None
+        self.reference = self.d_star[self.pairs[:, 0], self.pairs[:, 1]] if template else None
+        scene_hz = c.rate / self.scene_stride
+        per_robot = max(2, TRAIL_POINTS // len(config.ids))
+        self.trails = {rid: deque(maxlen=min(per_robot, max(2, int(v.trail * scene_hz) + 1)))
+                       for rid in config.ids}
+        self.obstacles: tuple[Obstacle, ...] = config.obstacles
+        self.drawn_ids: tuple[int, ...] | None = None
+        self.drawn_goal: tuple[float, float] | None = None
+        self.world_dirty = True
+
+    # -- raw messages in --------------------------------------------------------------
+
+    def take(self, key: str, log_time: int, payload: bytes) -> list[Out]:
+        """Viewer messages from one raw message; malformed or unrelated ones give none."""
+        leaf = key.rsplit("/", 1)[-1]
+        try:
+            if key == f"zf/{self.fleet}/world/truth":
+                return self.truth(Truth.decode(payload), log_time)
+            if key == f"zf/{self.fleet}/world/obstacles":
+                return self.set_obstacles(decode_obstacles(payload), log_time)
+            if key == f"zf/{self.fleet}/world/events":
+                return [self.event(Event.decode(payload), log_time)]
+            if leaf == "links" and key.startswith(f"zf/{self.fleet}/robot/"):
+                out = self.links(LinkReport.decode(payload), log_time)
+                return [] if out is None else [out]
+        except MessageError:
+            pass
+        return []
+
+    def set_obstacles(self, obstacles: tuple[Obstacle, ...], log_time: int) -> list[Out]:
+        """The world's obstacles (until they come, the config's)."""
+        self.obstacles = obstacles
+        return [self.world(log_time)]
+
+    def truth(self, truth: Truth, log_time: int) -> list[Out]:
+        xy = np.full((len(self.columns), 2), np.nan)
+        present = [(self.columns[i], i, p) for i, p in zip(truth.ids, truth.poses, strict=True)
+                   if i in self.columns]
+        for col, _, p in present:
+            xy[col] = p[:2]
+        out = []
+        ids = tuple(i for _, i, _ in present)
+        if ids != self.drawn_ids:
+            out.append(self.robots(ids, log_time))
+        if not ids:
+            return out
+        goal = tuple(self.config.control.goal_at(truth.t).tolist())
+        if self.world_dirty or goal != self.drawn_goal:
+            out.append(self.world(log_time, goal))
+        if truth.tick % self.tf_stride == 0:
+            out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": [
+                fg.frame_transform(log_time, f"robot_{i}", p[0], p[1], p[2])
+                for _, i, p in present]})))
+            out += self._plots(truth, xy, np.array(goal), log_time)
+        if truth.tick % self.scene_stride == 0:
+            for _, i, p in present:
+                self.trails[i].append(p[:2])
+            out.append(self._scene(xy, ids, log_time))
+        return out
+
+    def event(self, event: Event, log_time: int) -> Out:
+        level = {"collision": fg.LOG_ERROR, "watchdog": fg.LOG_WARNING,
+                 "left": fg.LOG_WARNING}.get(event.kind, fg.LOG_INFO)
+        who = "" if event.id is None else f" robot {event.id}"
+        detail = f" {json.dumps(event.detail, default=str)}" if event.detail else ""
+        text = f"t = {event.t:.2f} s: {event.kind}{who}{detail}"
+        return Out("/viz/log", LOG, log_time, _json(fg.log(log_time, level, text, "world")))
+
+    def links(self, report: LinkReport, log_time: int) -> Out | None:
+        msg: dict = {"timestamp": fg.stamp(log_time), "t": report.t, "id": report.id}
+        for sender, stats in report.links.items():
+            if not (str(sender).isdigit() and isinstance(stats, dict)
+                    and all(_is_int(stats.get(k)) for k in LINK_COUNTS)):
+                continue
+            entry = {k: stats[k] for k in LINK_COUNTS}
+            entry["loss"] = stats["dropped"] / stats["received"] if stats["received"] else 0.0
+            entry.update({k: float(stats[k]) for k in LINK_TIMES if _is_number(stats.get(k))})
+            msg[f"from_{sender}"] = entry
+        return Out(f"/plot/links/robot_{report.id}", LINK_STATS, log_time, _json(msg))
+
+    # -- what is drawn ----------------------------------------------------------------
+
+    def statics(self, log_time: int) -> list[Out]:
+        """The robots and the world again (for a live viewer that connects late)."""
+        out = [self.world(log_time, self.drawn_goal)]
+        if self.drawn_ids is not None:
+            out.insert(0, self.robots(self.drawn_ids, log_time))
+        return out
+
+    def robots(self, ids: tuple[int, ...], log_time: int) -> Out:
+        """Each robot in its own frame: body of its radius, heading arrow, offset point, id."""
+        self.drawn_ids = ids
+        r, l = self.config.world.robot_radius, self.config.control.offset
+        entities = [fg.entity(
+            log_time, f"robot_{i}", f"robot_{i}", frame_locked=True,
+            cylinders=[fg.cylinder(0.0, 0.0, 2.0 * r, 0.15, _rgba(i, 0.8))],
+            arrows=[fg.arrow(max(2.0 * r, l + 0.1), 0.2 * r, 0.2, (0.1, 0.1, 0.1, 1.0))],
+            spheres=[fg.sphere(l, 0.0, 0.2, 0.08, (0.0, 0.0, 0.0, 1.0))],
+            texts=[fg.text(0.0, 0.0, 0.6, str(i), (1.0, 1.0, 1.0, 1.0))]) for i in ids]
+        return Out("/viz/robots", SCENE, log_time,
+                   _json(fg.scene_update(entities, delete_all_at=log_time)))
+
+    def world(self, log_time: int, goal: tuple[float, float] | None = None) -> Out:
+        """Obstacles as the world has them, the goal of the moment and the waypoints."""
+        self.world_dirty = False
+        goal = goal or self.drawn_goal or tuple(self.config.control.goal_at(0.0).tolist())
+        self.drawn_goal = goal
+        entities = [_obstacle(log_time, k, o) for k, o in enumerate(self.obstacles)]
+        entities.append(fg.entity(log_time, "goal", spheres=[fg.sphere(*goal, 0.1, 0.3, GOAL)],
+                                  texts=[fg.text(*goal, 0.5, "goal", GOAL)]))
+        waypoints = self.config.control.waypoints
+        if waypoints:
+            entities.append(fg.entity(
+                log_time, "waypoints",
+                spheres=[fg.sphere(x, y, 0.1, 0.2, WAYPOINT) for _, x, y in waypoints],
+                texts=[fg.text(x, y, 0.4, f"from t = {t:g} s", WAYPOINT, 11.0)
+                       for t, x, y in waypoints]))
+        return Out("/viz/world", SCENE, log_time,
+                   _json(fg.scene_update(entities, delete_all_at=log_time)))
+
+    def _scene(self, xy: np.ndarray, ids: tuple[int, ...], log_time: int) -> Out:
+        """The neighbour graph (pairs closer than c) coloured by |d_ij − d*_ij|, and trails."""
+        cols = np.array([self.columns[i] for i in ids], dtype=int)
+        pairs = cols[close_pairs(xy[cols], self.config.control.interaction_range)]
+        d = np.linalg.norm(xy[pairs[:, 1]] - xy[pairs[:, 0]], axis=-1)
+        keep = np.argsort(d, kind="stable")[:self.config.viewer.max_edges]
+        pairs, d = pairs[keep], d[keep]
+        desired = self.d_star[pairs[:, 0], pairs[:, 1]]
+        colours = [error_colour(abs(a - b), b) for a, b in zip(d, desired, strict=True)]
+        points = xy[pairs].reshape(-1, 2)
+        graph = fg.entity(log_time, "neighbour_graph", lines=[fg.line(
+            fg.LINE_LIST, points, 0.04, (0.0, 1.0, 0.0, 1.0),
+            [c for c in colours for _ in range(2)])] if len(pairs) else [])
+        trails = fg.entity(log_time, "trails", lines=[
+            fg.line(fg.LINE_STRIP, self.trails[i], 0.03, _rgba(i, 0.7), z=0.01)
+            for i in ids if len(self.trails[i]) >= 2])
+        return Out("/viz/scene", SCENE, log_time, _json(fg.scene_update([graph, trails])))
+
+    def _plots(self, truth: Truth, xy: np.ndarray, goal: np.ndarray, log_time: int
+               ) -> list[Out]:
+        """d_ij of the judged pairs (as ``analyze`` computes them) and the formation."""
+        head = {"timestamp": fg.stamp(log_time), "t": truth.t, "tick": truth.tick}
+        d = np.linalg.norm(xy[self.pairs[:, 1]] - xy[self.pairs[:, 0]], axis=-1)
+        distances = dict(head)
+        distances.update({n: float(v) for n, v in zip(self.names, d, strict=True)
+                          if np.isfinite(v)})
+        formation = dict(head)
+        present = xy[np.isfinite(xy[:, 0])]
+        centre = present.mean(axis=0)
+        formation.update(barycentre={"x": float(centre[0]), "y": float(centre[1])},
+                         goal={"x": float(goal[0]), "y": float(goal[1])},
+                         barycentre_error=float(np.linalg.norm(centre - goal)))
+        if self.reference is None and truth.t >= self.config.scenario.settle_time - 1e-9:
+            self.reference = d.copy()  # without a template: the shape at the settle time
+        finite = np.isfinite(d)
+        if finite.any():
+            formation["min_distance"] = float(d[finite].min())
+            if self.reference is not None:
+                formation["shape_distortion"] = float(
+                    np.max(np.abs(d - self.reference)[finite]))
+        return [Out("/plot/inter_distances", INTER_DISTANCES, log_time, _json(distances)),
+                Out("/plot/formation", FORMATION, log_time, _json(formation))]
+
+
+def _obstacle(log_time: int, k: int, o: Obstacle) -> dict:
+    name = f"obstacle_{k}"
+    if isinstance(o, Circle):
+        return fg.entity(log_time, name, cylinders=[
+            fg.cylinder(o.center[0], o.center[1], 2.0 * o.radius, 0.5, OBSTACLE)])
+    if isinstance(o, Segment):
+        return fg.entity(log_time, name, lines=[
+            fg.line(fg.LINE_STRIP, (o.start, o.end), 0.08, OBSTACLE, z=0.25)])
+    assert isinstance(o, Polygon)
+    return fg.entity(log_time, name, lines=[
+        fg.line(fg.LINE_LOOP, o.vertices, 0.08, OBSTACLE, z=0.25)])
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and np.isfinite(value)
