@@ -2,9 +2,9 @@
 
 Beside them, the viewer channels (zformation/viz/viewer.py): JSON messages with a
 ``jsonschema`` schema record each, which Foxglove and PlotJuggler open; ``read_raw`` and
-the analysis read only the msgpack ones. The only module that imports mcap. Writing is chunked and zstd-compressed; reading is
-sequential and tolerant, so a file cut short by a crash still yields every complete
-chunk (``RunLog.truncated`` says so).
+the analysis read only the msgpack ones. The only module that imports mcap. Writing is
+chunked and zstd-compressed; reading is sequential and tolerant, so a file cut short by a
+crash still yields every complete chunk (``RunLog.truncated`` says so).
 """
 
 from __future__ import annotations
