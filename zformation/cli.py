@@ -84,6 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
+    p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="also serve the fleet live to Foxglove on ws://127.0.0.1:PORT "
+                        "(default 8765)")
+
+    p = sub.add_parser("view", help="serve a running fleet live to Foxglove (WebSocket)")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on")
 
     p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
     _config_args(p)
@@ -215,6 +224,19 @@ def cmd_record(args: argparse.Namespace) -> int:
         return RecorderNode(config, bus, Path(args.out), stop).run()
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.nodes.common import open_bus, stop_event
+    from zformation.nodes.view import ViewNode
+
+    config = load_config(args.config, args.overrides)
+    if not 0 <= args.port < 65536:
+        raise ConfigError("--port", f"must be a TCP port (0..65535), got {args.port}")
+    stop = stop_event()
+    with open_bus(config, _net_options(args), "view") as bus:
+        return ViewNode(config, bus, args.host, args.port, stop).run()
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
@@ -228,8 +250,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()
+    if args.view is not None and not 0 < args.view < 65536:
+        raise ConfigError("--view", f"must be a TCP port (1..65535), got {args.view}")
     code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
-                    stop).run()
+                    stop, args.view).run()
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1
@@ -330,7 +354,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
-            "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch,
+            "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch, "view": cmd_view,
             "router": cmd_router, "impair": cmd_impair,
             "sweep": cmd_sweep}
 

@@ -128,7 +128,8 @@ class ViewerConfig:
     rate: float | None = None  # Hz of /viz/tf and /plot/*: None = every control tick
     scene_rate: float = 2.0  # Hz of /viz/scene (neighbour graph, trails)
     trail: float = 10.0  # s of trail behind each robot
-    max_edges: int = 1000  # neighbour-graph lines and plotted pairs, at most
+    max_edges: int = 1000  # neighbour-graph lines drawn, at most (the shortest)
+    max_pairs: int = 100  # d_ij plotted, at most (the first judged pairs)
 
 
 @dataclass(frozen=True)
@@ -496,7 +497,8 @@ def _viewer(raw: dict, control_rate: float) -> ViewerConfig:
         rate=t.number("rate", None, low=0.0, high=control_rate, low_open=True),
         scene_rate=t.number("scene_rate", 2.0, low=0.0, high=control_rate, low_open=True),
         trail=t.number("trail", 10.0, low=0.0),
-        max_edges=t.integer("max_edges", 1000, low=0))
+        max_edges=t.integer("max_edges", 1000, low=0),
+        max_pairs=t.integer("max_pairs", 100, low=0))
     t.done()
     return out
 

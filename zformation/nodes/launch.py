@@ -1,6 +1,7 @@
 """`zformation launch`: the main job, as separate OS processes.
 
-Starts the world, waits for its listener, then the recorder and one process per robot;
+Starts the world, waits for its listener, then the recorder (and with --view the live
+Foxglove view, stopped first at the end) and one process per robot;
 shows progress (simulated time, robots alive); stops everything cleanly at the end or
 on Ctrl-C/SIGTERM (the recorder last, so that the file is finalised); then prints the
 analysis summary and writes the figure.
@@ -56,9 +57,9 @@ def _endpoint_ready(endpoint: str, timeout: float) -> bool:
 
 class Launcher:
     def __init__(self, config: Config, config_args: list[str], options: NetOptions, out: Path,
-                 clock: str, stop: threading.Event):
+                 clock: str, stop: threading.Event, view_port: int | None = None):
         self.config, self.config_args, self.options = config, config_args, options
-        self.out, self.clock, self.stop = out, clock, stop
+        self.out, self.clock, self.stop, self.view_port = out, clock, stop, view_port
         self.children: list[Child] = []
         self.inbox = Inbox()
 
@@ -91,6 +92,8 @@ class Launcher:
             self.shutdown()
             return 1
         self.spawn("recorder", ["record", "--out", str(self.out)])
+        if self.view_port is not None:
+            self.spawn("view", ["view", "--port", str(self.view_port)])
         for rid in self.config.ids:
             self.spawn(f"robot {rid}", ["robot", "--id", str(rid), "--expect-recorder"])
         with Bus(zenoh_config(self.config.network, self.options, "launch")) as bus:
@@ -136,6 +139,9 @@ class Launcher:
 
     def shutdown(self) -> None:
         """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last."""
+        for c in self.children:
+            if c.role == "view" and c.process.poll() is None:
+                _signal(c, signal.SIGTERM)  # it would serve on: nothing to wait for
         recorder = [c for c in self.children if c.role == "recorder"]
         others = [c for c in self.children if c.role != "recorder"]
         for group, patience in ((others, STOP_TIMEOUT), (recorder, RECORDER_TIMEOUT)):

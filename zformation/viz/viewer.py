@@ -99,7 +99,7 @@ class Viewer:
         self.tf_stride = _stride(c.rate, v.rate)
         self.scene_stride = _stride(c.rate, v.scene_rate)
         initial = np.array([r.pose[:2] for r in config.robots])
-        self.pairs = judged_pairs(config, initial)[:v.max_edges]
+        self.pairs = judged_pairs(config, initial)[:v.max_pairs]
         self.names = [f"d_{config.ids[i]}_{config.ids[j]}" for i, j in self.pairs]
         self.d_star = desired_distances(config)
         template = offsets_for(config) is not None
