@@ -366,7 +366,7 @@ def test_a_state_whose_crc_key_is_hit_is_rejected():
 # -- 6. the sweep ---------------------------------------------------------------------------
 def test_sweep_writes_runs_csv_and_figure(tmp_path):
     out = tmp_path / "sweep"
-    done = subprocess.run(zf("sweep", FIG5, "--delay", "0,200", "--loss", "0,0.5", "--seeds", "1",
+    done = subprocess.run(zf("sweep", FIG5, "--delay", "0,0.2s", "--loss", "0,50%", "--seeds", "1",
                              "--compensation", "none,extrapolate", "--workers", "2",
                              "--out", out, "--set", "scenario.duration=20",
                              *net_set(fresh_port())),
@@ -400,6 +400,9 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
 @pytest.mark.parametrize(("args", "key"), [
     (["--loss", "2"], "--loss"),
     (["--delay", "x"], "--delay"),
+    (["--delay", "0,400"], "--delay"),  # a bare number: which unit? (the message says)
+    (["--delay=-5ms"], "--delay"),
+    (["--loss", "150%"], "--loss"),
 ])
 def test_bad_sweep_arguments_are_one_line_and_status_2(tmp_path, args, key):
     out = tmp_path / "sweep"

@@ -96,8 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
     _config_args(p)
-    p.add_argument("--delay", default="0,50,100,200,400,800", help="delays [ms], comma-separated")
-    p.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss fractions, comma-separated")
+    p.add_argument("--delay", default="0,50ms,100ms,200ms,400ms,800ms",
+                   help="delays with a unit as in [links] (400ms, 0.4s), comma-separated")
+    p.add_argument("--loss", default="0,0.1,0.3,0.5",
+                   help="loss fractions or percentages (10%%), comma-separated")
     p.add_argument("--compensation", default="none", help="none,extrapolate")
     p.add_argument("--seeds", type=int, default=1, help="seeds per grid point")
     p.add_argument("--out", required=True, help="output directory")
@@ -266,24 +268,49 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return code
 
 
-def _numbers(text: str, key: str) -> list[float]:
+def _items(text: str, key: str) -> list[str]:
+    items = [v.strip() for v in text.split(",") if v.strip()]
+    if not items:
+        raise ConfigError(key, f"needs comma-separated values, got {text!r}")
+    return items
+
+
+def _bare_number(text: str) -> float | None:
     try:
-        values = [float(v) for v in text.split(",") if v.strip()]
+        return float(text)
     except ValueError:
-        raise ConfigError(key, f"needs comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 for v in values):
-        raise ConfigError(key, f"needs non-negative numbers, got {text!r}")
-    return values
+        return None
+
+
+def _delays_ms(text: str) -> list[float]:
+    """--delay as [links] delay reads it ("400ms", "0.4s"). A bare number other than 0 is
+    refused: [links] reads it as seconds, and this option used to read milliseconds."""
+    from zformation.net.units import parse_duration
+
+    out = []
+    for item in _items(text, "--delay"):
+        number = _bare_number(item)
+        if number is not None and number != 0.0:
+            raise ConfigError("--delay", f"{item!r} has no unit: write {item}ms, or seconds "
+                                         f"as {item}s (the units of [links] delay)")
+        out.append(0.0 if number is not None else 1e3 * parse_duration(item, "--delay"))
+    return out
+
+
+def _losses(text: str) -> list[float]:
+    """--loss as [links] loss reads it: fractions (0.1) or percentages ("10%")."""
+    from zformation.net.units import parse_probability
+
+    return [parse_probability(item if _bare_number(item) is None else _bare_number(item),
+                              "--loss") for item in _items(text, "--loss")]
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from zformation.analysis.plots import plot_sweep
     from zformation.analysis.sweep import run_sweep
 
-    delays = _numbers(args.delay, "--delay")
-    losses = _numbers(args.loss, "--loss")
-    if any(v > 1 for v in losses):
-        raise ConfigError("--loss", "loss fractions must be in [0, 1]")
+    delays = _delays_ms(args.delay)
+    losses = _losses(args.loss)
     comps = [c.strip() for c in args.compensation.split(",") if c.strip()]
     if not comps or any(c not in ("none", "extrapolate") for c in comps):
         raise ConfigError("--compensation", "must be none and/or extrapolate")

@@ -15,6 +15,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
+from tqdm import tqdm
+
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config
 from zformation.runlog import read_run_log
@@ -67,9 +69,11 @@ def run_sweep(config_path: str, overrides: list[str], delays_ms: list[float],
     with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
         futures = [pool.submit(_run, config_path, overrides, p, str(out_dir),
                                base.scenario.seed) for p in points]
-        for done, future in enumerate(as_completed(futures), 1):
-            rows.append(future.result())
-            _progress(done, len(points))
+        with tqdm(total=len(points), unit="run", file=sys.stderr,
+                  disable=not sys.stderr.isatty()) as progress:
+            for future in as_completed(futures):
+                rows.append(future.result())
+                progress.update()
     rows.sort(key=lambda r: (r["compensation"], r["loss"], r["delay_ms"], r["seed"]))
     reference = next((r["final"] for r in rows if r["delay_ms"] == 0 and r["loss"] == 0), None)
     for r in rows:
@@ -83,10 +87,3 @@ def run_sweep(config_path: str, overrides: list[str], delays_ms: list[float],
         writer.writerows(rows)
     return rows
 
-
-def _progress(done: int, total: int) -> None:
-    width = 30
-    filled = int(width * done / total)
-    end = "\n" if done == total else ""
-    print(f"\r[{'#' * filled}{'-' * (width - filled)}] {done}/{total} runs", end=end,
-          file=sys.stderr, flush=True)

@@ -20,6 +20,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from tqdm import tqdm
+
 from zformation.config import Config
 from zformation.net import keys
 from zformation.net.messages import MessageError, Truth
@@ -105,14 +107,22 @@ class Launcher:
         return code
 
     def supervise(self, world: Child) -> int:
+        """Follow the run (a progress bar on a terminal, else a line every 5 s) until the
+        world exits."""
+        duration = self.config.scenario.duration
+        with tqdm(total=duration, bar_format="{l_bar}{bar}| t = {n:.1f}/{total:g} s",
+                  file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
+            return self._follow(world, bar)
+
+    def _follow(self, world: Child, bar: tqdm) -> int:
         alive: set[str] = set()
         t_sim = 0.0
         report = Deadline(0.0)
-        interactive = sys.stderr.isatty()
         duration = self.config.scenario.duration
         n = len(self.config.ids)
         while world.process.poll() is None:
             if self.stop.is_set():
+                bar.close()
                 say("launch", "interrupted: stopping every process")
                 return 130
             item = self.inbox.get(0.2)
@@ -123,15 +133,14 @@ class Launcher:
                     with contextlib.suppress(MessageError):
                         t_sim = max(t_sim, Truth.decode(item.payload).t)
                 item = self.inbox.get_nowait()
-            if report.passed():
-                line = f"t = {t_sim:6.2f} / {duration:g} s   robots alive {len(alive)}/{n}"
-                if interactive:
-                    print(f"\r{line}", end="", file=sys.stderr, flush=True)
-                else:
-                    say("launch", line)
-                report = Deadline(0.5 if interactive else 5.0)
-        if interactive:
-            print(file=sys.stderr)
+            if not bar.disable:
+                bar.update(min(t_sim, duration) - bar.n)
+                bar.set_description_str(f"robots alive {len(alive)}/{n}", refresh=False)
+            elif report.passed():
+                say("launch", f"t = {t_sim:6.2f} / {duration:g} s   robots alive "
+                              f"{len(alive)}/{n}")
+                report = Deadline(5.0)
+        bar.close()
         if world.process.returncode != 0:
             say("launch", f"the world exited with status {world.process.returncode}")
             return 1
