@@ -85,14 +85,18 @@ def angle_gap(a: float, b: float) -> float:
 
 
 def check_transforms(viewer: dict, raw: dict) -> None:
-    """One FrameTransforms per truth (tick), one transform per robot, equal to the truth."""
+    """One FrameTransforms per truth (tick), one transform per robot, equal to the truth,
+    and one of the frame "fleet" at the barycentre."""
     truths = raw[f"zf/{FLEET}/world/truth"]
     tfs = viewer["/viz/tf"]
     assert len(tfs) == len(truths)
     for (t_truth, truth), (t_tf, _, msg) in zip(truths, tfs, strict=True):
         assert t_tf == t_truth
         by_child = {tf["child_frame_id"]: tf for tf in msg["transforms"]}
-        assert len(by_child) == len(msg["transforms"]) == len(truth["ids"])
+        assert len(by_child) == len(msg["transforms"]) == len(truth["ids"]) + 1
+        centre = np.mean(np.array(truth["poses"])[:, :2], axis=0)
+        fleet = by_child.pop("fleet")["translation"]
+        assert (fleet["x"], fleet["y"]) == pytest.approx(tuple(centre), abs=1e-12)
         for rid, (x, y, theta) in zip(truth["ids"], truth["poses"], strict=True):
             tf = by_child[f"robot_{rid}"]
             assert tf["parent_frame_id"] == "world"
@@ -378,3 +382,23 @@ def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port,
     assert view.wait(20) == 0, view.text()
     assert "Traceback" not in view.text()
     view.wait_line(r"stopped; sent \d+ messages", 5)
+
+
+def test_foxglove_layout_names_what_the_log_has(batch):
+    """docs/foxglove_layout.json: its 3D panel follows a frame of /viz/tf and shows topics
+    of the log, its plots' paths and its log panel's topic are in the log."""
+    layout = json.loads((Path(__file__).resolve().parent.parent / "docs"
+                         / "foxglove_layout.json").read_text())
+    viewer, _ = read_log(batch[0])
+    panels = layout["configById"]
+    three_d = panels["3D!fleet"]
+    assert three_d["followTf"] in {tf["child_frame_id"]
+                                   for tf in viewer["/viz/tf"][-1][2]["transforms"]}
+    assert set(three_d["topics"]) <= set(viewer)
+    for panel in ("Plot!distances", "Plot!formation"):
+        for path in panels[panel]["paths"]:
+            topic, field = path["value"].split(".")
+            assert any(field in msg for _, _, msg in viewer[topic]), path
+    assert panels["RosOut!events"]["topicToRender"] in viewer
+    leaves = json.dumps(layout["layout"])
+    assert all(f'"{name}"' in leaves for name in panels)

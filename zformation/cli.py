@@ -129,6 +129,14 @@ def default_run_path(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
+def foxglove_hint(config, out: Path) -> str:
+    """How to open the run log in Foxglove (or why it has nothing for it)."""
+    if not config.viewer.enabled:
+        return "viewer channels off ([viewer] enabled = false): nothing for Foxglove"
+    return (f"to see the run: open {out} in Foxglove (Open local file; layout "
+            "docs/foxglove_layout.json) or PlotJuggler; README 'See a run in Foxglove'")
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
@@ -144,6 +152,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
           f"{elapsed:.2f} s)")
     log = read_run_log(out)
     print(format_summary(compute_metrics(log)))
+    print(foxglove_hint(config, out))
     if args.plot:
         from zformation.analysis.plots import plot_run
 
@@ -265,6 +274,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.analysis.plots import plot_run
 
     print(f"figure: {plot_run(log, args.plot or out.with_suffix('.png'))}")
+    print(foxglove_hint(config, out))
     return code
 
 

@@ -8,12 +8,14 @@ view (``zformation view``) all go through here, so the three show the same thing
 derived message takes its raw message's log time, also as its own ``timestamp``.
 
 Topics, and when each is written (see the README's run-log section):
-``/viz/tf`` one transform world → robot_<id> per robot, every `rate` tick;
+``/viz/tf`` one transform world → robot_<id> per robot and world → fleet (the barycentre),
+every `rate` tick;
 ``/viz/robots`` the bodies (radius, heading arrow, offset point l, id), frame-locked to
 their transforms, once and when the fleet changes; ``/viz/world`` obstacles, goal and
 waypoints, once and when the goal moves; ``/viz/scene`` the neighbour graph (pairs closer
 than c, coloured by |d_ij − d*_ij|, the `max_edges` shortest) and trails, at `scene_rate`;
-``/viz/log`` events; ``/plot/inter_distances``, ``/plot/formation`` at `rate`;
+``/viz/log`` events; ``/plot/inter_distances`` (the first `max_pairs` judged pairs) and
+``/plot/formation`` at `rate`;
 ``/plot/links/robot_<i>`` each link report of robot i.
 """
 
@@ -38,6 +40,7 @@ from zformation.viz import foxglove as fg
 TRANSFORMS, SCENE, LOG = "foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log"
 INTER_DISTANCES, FORMATION, LINK_STATS = ("zformation.InterDistances", "zformation.Formation",
                                           "zformation.LinkStats")
+FLEET_FRAME = "fleet"  # at the barycentre, heading 0: what a 3D panel follows
 TRAIL_POINTS = 8192  # trail points per scene message for the whole fleet, at most
 PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16),
            (0.58, 0.4, 0.74), (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5),
@@ -153,9 +156,12 @@ class Viewer:
         if self.world_dirty or goal != self.drawn_goal:
             out.append(self.world(log_time, goal))
         if truth.tick % self.tf_stride == 0:
+            centre = xy[np.isfinite(xy[:, 0])].mean(axis=0)
             out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": [
-                fg.frame_transform(log_time, f"robot_{i}", p[0], p[1], p[2])
-                for _, i, p in present]})))
+                *(fg.frame_transform(log_time, f"robot_{i}", p[0], p[1], p[2])
+                  for _, i, p in present),
+                fg.frame_transform(log_time, FLEET_FRAME, float(centre[0]), float(centre[1]),
+                                   0.0)]})))
             out += self._plots(truth, xy, np.array(goal), log_time)
         if truth.tick % self.scene_stride == 0:
             for _, i, p in present:
