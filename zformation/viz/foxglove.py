@@ -7,7 +7,8 @@ there); the viewer (viewer.py) decides what to draw. Pure: no I/O, no foxglove p
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+
+import numpy as np
 
 Color = tuple[float, float, float, float]
 
@@ -39,10 +40,26 @@ def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, theta: float = 0.0) -> 
     return {"position": point(x, y, z), "orientation": yaw_quaternion(theta)}
 
 
+IDENTITY = pose()  # shared by every line: its points are in the entity's frame
+
+
 def frame_transform(ns: int, child: str, x: float, y: float, theta: float) -> dict:
     """foxglove.FrameTransform world → child: the unicycle pose (x, y, θ) at z = 0."""
     return {"timestamp": stamp(ns), "parent_frame_id": WORLD, "child_frame_id": child,
             "translation": point(x, y), "rotation": yaw_quaternion(theta)}
+
+
+def frame_transforms(ns: int, children: list[str], poses: np.ndarray) -> list[dict]:
+    """``frame_transform`` of each (x, y, θ) row of `poses`, vectorised (one per robot per
+    tick is the largest part of a big fleet's viewer channels)."""
+    at = stamp(ns)
+    half = 0.5 * poses[:, 2]
+    rows = zip(children, poses[:, 0].tolist(), poses[:, 1].tolist(),
+               np.round(np.sin(half), 9).tolist(), np.round(np.cos(half), 9).tolist(),
+               strict=True)
+    return [{"timestamp": at, "parent_frame_id": WORLD, "child_frame_id": child,
+             "translation": {"x": x, "y": y, "z": 0.0},
+             "rotation": {"x": 0, "y": 0, "z": qz, "w": qw}} for child, x, y, qz, qw in rows]
 
 
 def entity(ns: int, entity_id: str, frame_id: str = WORLD, frame_locked: bool = False,
@@ -89,14 +106,22 @@ def text(x: float, y: float, z: float, label: str, c: Color, size: float = 14.0)
             "scale_invariant": True, "color": color(c), "text": label}
 
 
-def line(kind: int, xy: Sequence[Sequence[float]], thickness: float, c: Color,
-         colors: Sequence[Color] = (), z: float = 0.02) -> dict:
-    """A line primitive through points (x, y) at height z, to the mm; `colors` one per
-    point."""
-    return {"type": kind, "pose": pose(), "thickness": thickness, "scale_invariant": False,
-            "points": [point(round(float(x), 3), round(float(y), 3), z) for x, y in xy],
-            "color": color(c),
-            "colors": [color(k) for k in colors], "indices": []}
+def points(xy: np.ndarray, z: float) -> list[dict]:
+    """foxglove.Point3 of points (N, 2) at height z, to the mm (a shorter text)."""
+    return [{"x": x, "y": y, "z": z} for x, y in np.round(xy, 3).reshape(-1, 2).tolist()]
+
+
+def colors(rgba: np.ndarray) -> list[dict]:
+    """foxglove.Color of colours (N, 4) in [0, 1], to 1e-3."""
+    return [{"r": r, "g": g, "b": b, "a": a}
+            for r, g, b, a in np.round(rgba, 3).reshape(-1, 4).tolist()]
+
+
+def line(kind: int, pts: list[dict], thickness: float, c: Color,
+         per_point: list[dict] | None = None) -> dict:
+    """A line primitive through `pts` (see ``points``); `per_point` colours, if any."""
+    return {"type": kind, "pose": IDENTITY, "thickness": thickness, "scale_invariant": False,
+            "points": pts, "color": color(c), "colors": per_point or [], "indices": []}
 
 
 def log(ns: int, level: int, message: str, name: str) -> dict:

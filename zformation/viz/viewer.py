@@ -28,6 +28,7 @@ from functools import cache
 from importlib import resources
 
 import numpy as np
+import orjson
 
 from zformation.analysis.metrics import judged_pairs
 from zformation.config import Config
@@ -73,7 +74,8 @@ def write_log(log, outs: list[Out]) -> None:
 
 
 def _json(obj: dict) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    """Compact JSON; floats in their shortest exact form (orjson: as json, 5-10x faster)."""
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def _stride(control_rate: float, rate: float | None) -> int:
@@ -85,10 +87,11 @@ def _rgba(rid: int, alpha: float = 1.0) -> fg.Color:
     return (*PALETTE[rid % len(PALETTE)], alpha)
 
 
-def error_colour(error: float, desired: float) -> fg.Color:
-    """Green on the desired distance, yellow at 12.5 % off, red from 25 % off."""
-    s = min(1.0, error / (0.25 * desired)) if desired > 0 else 1.0
-    return (min(1.0, 2.0 * s), min(1.0, 2.0 * (1.0 - s)), 0.0, 1.0)
+def error_colours(error: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """(P, 4) colours: green on the desired distance, yellow 12.5 % off, red from 25 % off."""
+    s = np.clip(error / np.maximum(0.25 * desired, 1e-9), 0.0, 1.0)
+    return np.stack([np.minimum(1.0, 2.0 * s), np.minimum(1.0, 2.0 * (1.0 - s)),
+                     np.zeros_like(s), np.ones_like(s)], axis=-1)
 
 
 class Viewer:
@@ -99,6 +102,7 @@ class Viewer:
         v, c = config.viewer, config.control
         self.fleet = config.scenario.name
         self.columns = {rid: n for n, rid in enumerate(config.ids)}
+        self.frames = {rid: f"robot_{rid}" for rid in config.ids}
         self.tf_stride = _stride(c.rate, v.rate)
         self.scene_stride = _stride(c.rate, v.scene_rate)
         initial = np.array([r.pose[:2] for r in config.robots])
@@ -157,15 +161,16 @@ class Viewer:
             out.append(self.world(log_time, goal))
         if truth.tick % self.tf_stride == 0:
             centre = xy[np.isfinite(xy[:, 0])].mean(axis=0)
-            out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": [
-                *(fg.frame_transform(log_time, f"robot_{i}", p[0], p[1], p[2])
-                  for _, i, p in present),
-                fg.frame_transform(log_time, FLEET_FRAME, float(centre[0]), float(centre[1]),
-                                   0.0)]})))
+            transforms = fg.frame_transforms(log_time, [self.frames[i] for i in ids],
+                                             np.array([p for _, _, p in present]))
+            transforms.append(fg.frame_transform(log_time, FLEET_FRAME, float(centre[0]),
+                                                 float(centre[1]), 0.0))
+            out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": transforms})))
             out += self._plots(truth, xy, np.array(goal), log_time)
         if truth.tick % self.scene_stride == 0:
-            for _, i, p in present:
-                self.trails[i].append(p[:2])
+            for (_, i, _), pt in zip(present, fg.points(xy[[c for c, _, _ in present]], 0.01),
+                                     strict=True):
+                self.trails[i].append(pt)
             out.append(self._scene(xy, ids, log_time))
         return out
 
@@ -237,13 +242,12 @@ class Viewer:
         keep = np.argsort(d, kind="stable")[:self.config.viewer.max_edges]
         pairs, d = pairs[keep], d[keep]
         desired = self.d_star[pairs[:, 0], pairs[:, 1]]
-        colours = [error_colour(abs(a - b), b) for a, b in zip(d, desired, strict=True)]
-        points = xy[pairs].reshape(-1, 2)
+        colours = np.repeat(error_colours(np.abs(d - desired), desired), 2, axis=0)
         graph = fg.entity(log_time, "neighbour_graph", lines=[fg.line(
-            fg.LINE_LIST, points, 0.04, (0.0, 1.0, 0.0, 1.0),
-            [c for c in colours for _ in range(2)])] if len(pairs) else [])
+            fg.LINE_LIST, fg.points(xy[pairs], 0.02), 0.04, (0.0, 1.0, 0.0, 1.0),
+            fg.colors(colours))] if len(pairs) else [])
         trails = fg.entity(log_time, "trails", lines=[
-            fg.line(fg.LINE_STRIP, self.trails[i], 0.03, _rgba(i, 0.7), z=0.01)
+            fg.line(fg.LINE_STRIP, list(self.trails[i]), 0.03, _rgba(i, 0.7))
             for i in ids if len(self.trails[i]) >= 2])
         return Out("/viz/scene", SCENE, log_time, _json(fg.scene_update([graph, trails])))
 
@@ -280,10 +284,14 @@ def _obstacle(log_time: int, k: int, o: Obstacle) -> dict:
             fg.cylinder(o.center[0], o.center[1], 2.0 * o.radius, 0.5, OBSTACLE)])
     if isinstance(o, Segment):
         return fg.entity(log_time, name, lines=[
-            fg.line(fg.LINE_STRIP, (o.start, o.end), 0.08, OBSTACLE, z=0.25)])
+            fg.line(fg.LINE_STRIP, _exact_points((o.start, o.end)), 0.08, OBSTACLE)])
     assert isinstance(o, Polygon)
     return fg.entity(log_time, name, lines=[
-        fg.line(fg.LINE_LOOP, o.vertices, 0.08, OBSTACLE, z=0.25)])
+        fg.line(fg.LINE_LOOP, _exact_points(o.vertices), 0.08, OBSTACLE)])
+
+
+def _exact_points(xy) -> list[dict]:
+    return [fg.point(float(x), float(y), 0.25) for x, y in xy]
 
 
 def _is_int(value) -> bool:
