@@ -2,7 +2,7 @@
 with them, for 4, 64 and 1,024 robots (bench_batch.py's grid fleets and obstacles).
 
 Each run is its own process, without then with the viewer channels, at their default
-rates; the runs are short (the cost per tick and the size per second settle within a few
+rates, timed in CPU seconds of the process (the machine is shared: wall time is given too); the runs are short (the cost per tick and the size per second settle within a few
 seconds of simulated time, once the 10 s trails are full, which for 1,024 robots is after
 4 s: trails are cut to 8 points each); medians of 3 runs up to 64 robots. Also the share of each viewer topic in the file
 (uncompressed bytes). Usage: python bench/bench_viewer.py [--sizes 4,64,1024]
@@ -37,9 +37,9 @@ def one(n: int, duration: float, enabled: bool) -> dict:
         path = Path(tmp) / "bench.toml"
         path.write_text(scenario(n, duration))
         config = load_config(path, [f"viewer.enabled={str(enabled).lower()}"])
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         run_batch(config, Path(tmp) / "run.mcap")
-        elapsed = time.perf_counter() - start
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
         size = (Path(tmp) / "run.mcap").stat().st_size
         topics: Counter[str] = Counter()
         with open(Path(tmp) / "run.mcap", "rb") as f:
@@ -47,7 +47,8 @@ def one(n: int, duration: float, enabled: bool) -> dict:
                 raw = channel.message_encoding == "msgpack"
                 topics["raw (msgpack)" if raw else channel.topic] += len(message.data)
     return {"robots": n, "viewer": enabled, "ticks": config.ticks, "seconds": elapsed,
-            "ticks_per_second": config.ticks / elapsed, "log_mib": size / 2**20,
+            "ticks_per_second": config.ticks / elapsed, "cpu_seconds": cpu,
+            "ticks_per_cpu_second": config.ticks / cpu, "log_mib": size / 2**20,
             "uncompressed_mib": {k: round(v / 2**20, 3) for k, v in sorted(topics.items())}}
 
 
@@ -67,12 +68,13 @@ def main() -> None:
         runs = [[json.loads(subprocess.check_output(
             [sys.executable, __file__, "--one", str(n), *(["--viewer"] if on else [])]))
             for on in (False, True)] for _ in range(repeats)]
-        pair = [sorted((r[k] for r in runs), key=lambda r: r["seconds"])[repeats // 2]
+        pair = [sorted((r[k] for r in runs), key=lambda r: r["cpu_seconds"])[repeats // 2]
                 for k in (0, 1)]
         off, on = pair
         rows += pair
-        print(f"{n:5d} robots: {off['ticks_per_second']:8.1f} -> {on['ticks_per_second']:8.1f}"
-              f" ticks/s, log {off['log_mib']:7.2f} -> {on['log_mib']:7.2f} MiB "
+        print(f"{n:5d} robots: {off['ticks_per_cpu_second']:8.1f} -> "
+              f"{on['ticks_per_cpu_second']:8.1f} ticks per CPU second (wall: "
+              f"{off['ticks_per_second']:.1f} -> {on['ticks_per_second']:.1f}), log {off['log_mib']:7.2f} -> {on['log_mib']:7.2f} MiB "
               f"({on['log_mib'] / off['log_mib']:.2f}x)", flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
