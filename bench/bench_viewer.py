@@ -1,12 +1,13 @@
 """Benchmark of the viewer channels in the batch run log: ticks/s and log MiB without and
 with them, for 4, 64 and 1,024 robots (bench_batch.py's grid fleets and obstacles).
 
-Each run is its own process, without then with the viewer channels, at their default
-rates, timed in CPU seconds of the process (the machine is shared: wall time is given too); the runs are short (the cost per tick and the size per second settle within a few
-seconds of simulated time, once the 10 s trails are full, which for 1,024 robots is after
-4 s: trails are cut to 8 points each); medians of 3 runs up to 64 robots. Also the share of each viewer topic in the file
-(uncompressed bytes). Usage: python bench/bench_viewer.py [--sizes 4,64,1024]
-[--out bench/results/viewer.json]
+Each run is its own process, without then with the viewer channels at their default
+rates, timed in CPU seconds of the process (the machine is shared; wall time is given
+too). The runs are short: the cost per tick and the size per second settle within a few
+seconds of simulated time, once the 10 s trails are full (for 1,024 robots after 4 s:
+trails are cut to 8 points each). Medians of 3 runs up to 64 robots. Also the share of
+each topic in the file (uncompressed bytes).
+Usage: python bench/bench_viewer.py [--sizes 4,64,1024] [--out bench/results/viewer.json]
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def main() -> None:
         rows += pair
         print(f"{n:5d} robots: {off['ticks_per_cpu_second']:8.1f} -> "
               f"{on['ticks_per_cpu_second']:8.1f} ticks per CPU second (wall: "
-              f"{off['ticks_per_second']:.1f} -> {on['ticks_per_second']:.1f}), log {off['log_mib']:7.2f} -> {on['log_mib']:7.2f} MiB "
+              f"{off['ticks_per_second']:.1f} -> {on['ticks_per_second']:.1f}), "
+              f"log {off['log_mib']:7.2f} -> {on['log_mib']:7.2f} MiB "
               f"({on['log_mib'] / off['log_mib']:.2f}x)", flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),

@@ -1,0 +1,1 @@
+"""What Foxglove and PlotJuggler show of a run: the viewer channels (viewer.py)."""

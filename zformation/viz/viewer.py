@@ -133,8 +133,7 @@ class Viewer:
             if key == f"zf/{self.fleet}/world/events":
                 return [self.event(Event.decode(payload), log_time)]
             if leaf == "links" and key.startswith(f"zf/{self.fleet}/robot/"):
-                out = self.links(LinkReport.decode(payload), log_time)
-                return [] if out is None else [out]
+                return [self.links(LinkReport.decode(payload), log_time)]
         except MessageError:
             pass
         return []
@@ -145,6 +144,8 @@ class Viewer:
         return [self.world(log_time)]
 
     def truth(self, truth: Truth, log_time: int) -> list[Out]:
+        """What a tick's ground truth changes: transforms, plots, and at their rates the
+        scene (and robots and world when the fleet or the goal changed)."""
         xy = np.full((len(self.columns), 2), np.nan)
         present = [(self.columns[i], i, p) for i, p in zip(truth.ids, truth.poses, strict=True)
                    if i in self.columns]
@@ -182,7 +183,8 @@ class Viewer:
         text = f"t = {event.t:.2f} s: {event.kind}{who}{detail}"
         return Out("/viz/log", LOG, log_time, _json(fg.log(log_time, level, text, "world")))
 
-    def links(self, report: LinkReport, log_time: int) -> Out | None:
+    def links(self, report: LinkReport, log_time: int) -> Out:
+        """A robot's link report as plot fields from_<j> (malformed entries left out)."""
         msg: dict = {"timestamp": fg.stamp(log_time), "t": report.t, "id": report.id}
         for sender, stats in report.links.items():
             if not (str(sender).isdigit() and isinstance(stats, dict)
