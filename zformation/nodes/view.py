@@ -39,8 +39,11 @@ class ViewNode:
         self.sent = 0
 
     def run(self) -> int:
-        server = foxglove.start_server(name=f"zformation {self.fleet}", host=self.host,
-                                       port=self.port, context=self.context)
+        try:
+            server = foxglove.start_server(name=f"zformation {self.fleet}", host=self.host,
+                                           port=self.port, context=self.context)
+        except RuntimeError as exc:  # the port taken, a bad address
+            raise ConnectionError(f"cannot serve on {self.host}:{self.port}: {exc}") from None
         try:
             say("view", f"serving fleet {self.fleet} on ws://{self.host}:{server.port} "
                         "(Foxglove: Open connection, Foxglove WebSocket)")
