@@ -376,7 +376,7 @@ def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port,
     topics = {c["topic"] for c in client.channels.values()}
     assert {"/viz/tf", "/viz/scene", "/viz/robots", "/viz/world"} <= topics, topics
     assert seen["foxglove.SceneUpdate"] >= 3 and seen["foxglove.FrameTransforms"] >= 20, seen
-    assert tf_robots == {f"robot_{i}" for i in IDS}
+    assert tf_robots == {f"robot_{i}" for i in IDS} | {"fleet"}
     assert launch.wait(120) == 0, launch.text()
     view.popen.send_signal(2)  # Ctrl-C
     assert view.wait(20) == 0, view.text()
