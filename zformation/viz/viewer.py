@@ -34,6 +34,7 @@ from zformation.analysis.metrics import judged_pairs
 from zformation.config import Config
 from zformation.control.formation import desired_distances, offsets_for
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
+from zformation.net import keys
 from zformation.net.messages import Event, LinkReport, MessageError, Truth, decode_obstacles
 from zformation.sim.collisions import close_pairs
 from zformation.viz import foxglove as fg
@@ -100,7 +101,10 @@ class Viewer:
     def __init__(self, config: Config):
         self.config = config
         v, c = config.viewer, config.control
-        self.fleet = config.scenario.name
+        fleet = config.scenario.name
+        self.keys = {leaf: keys.world_key(fleet, leaf) for leaf in ("truth", "obstacles",
+                                                                   "events")}
+        self.keys["robot"] = f"zf/{fleet}/robot/"
         self.columns = {rid: n for n, rid in enumerate(config.ids)}
         self.frames = {rid: f"robot_{rid}" for rid in config.ids}
         self.tf_stride = _stride(c.rate, v.rate)
@@ -124,15 +128,14 @@ class Viewer:
 
     def take(self, key: str, log_time: int, payload: bytes) -> list[Out]:
         """Viewer messages from one raw message; malformed or unrelated ones give none."""
-        leaf = key.rsplit("/", 1)[-1]
         try:
-            if key == f"zf/{self.fleet}/world/truth":
+            if key == self.keys["truth"]:
                 return self.truth(Truth.decode(payload), log_time)
-            if key == f"zf/{self.fleet}/world/obstacles":
+            if key == self.keys["obstacles"]:
                 return self.set_obstacles(decode_obstacles(payload), log_time)
-            if key == f"zf/{self.fleet}/world/events":
+            if key == self.keys["events"]:
                 return [self.event(Event.decode(payload), log_time)]
-            if leaf == "links" and key.startswith(f"zf/{self.fleet}/robot/"):
+            if key.endswith("/links") and key.startswith(self.keys["robot"]):
                 return [self.links(LinkReport.decode(payload), log_time)]
         except MessageError:
             pass
