@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import math
+import random
+import socket
 import struct
 import time
 from collections import defaultdict
@@ -66,6 +68,21 @@ def read_log(path: Path) -> tuple[dict[str, list], dict[str, list]]:
             validators[schema.id].validate(decoded)
             viewer[channel.topic].append((message.log_time, schema.name, decoded))
     return viewer, raw
+
+
+def free_tcp_port() -> int:
+    """A loopback port free right now for the WebSocket server, below the ephemeral range
+    as conftest's free_port (so that no outgoing connection takes it meanwhile)."""
+    rng = random.Random(time.monotonic_ns())
+    for _ in range(200):
+        port = rng.randrange(20000, 32000)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free loopback port found")
 
 
 def fig5_with_obstacles(tmp_path: Path) -> Path:
@@ -259,9 +276,13 @@ def test_launched_run_viewer_messages_validate_and_equal_the_batch(processes, fr
     sets = ["--set", "scenario.duration=3", *net_set(free_port)]
     config_path = fig5_with_obstacles(tmp_path)
     out = tmp_path / "launched.mcap"
-    launch = processes.start(zf("launch", config_path, "--out", out, *sets), "launch",
-                             cwd=tmp_path)
+    ws_port = free_tcp_port()
+    launch = processes.start(zf("launch", config_path, "--out", out, "--view", ws_port,
+                                *sets), "launch", cwd=tmp_path)
     assert launch.wait(120) == 0, launch.text()
+    launch.wait_line(rf"\[view \d+\] serving fleet {FLEET} on ws://127.0.0.1:{ws_port}", 1)
+    launch.wait_line(r"\[view \d+\] stopped; sent \d+ messages", 1)  # stopped with the fleet
+    assert "in Foxglove" in launch.text("stdout")
     viewer, raw = read_log(out)
     check_transforms(viewer, raw)
     assert len(viewer["/viz/tf"]) == 61
@@ -333,13 +354,9 @@ class FoxgloveClient:
 
 @pytest.mark.slow
 def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port, tmp_path):
-    import socket
-
     from websockets.sync.client import connect
 
-    with socket.socket() as s:  # a free port for the WebSocket server
-        s.bind(("127.0.0.1", 0))
-        ws_port = s.getsockname()[1]
+    ws_port = free_tcp_port()
     sets = ["--set", "scenario.duration=8", *net_set(free_port)]
     view = processes.start(zf("view", FIG5, "--port", ws_port, *sets), "view")
     view.wait_line(rf"serving fleet {FLEET} on ws://127.0.0.1:{ws_port}", STARTUP)
