@@ -613,7 +613,7 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
             while not (ok or exited) and time.monotonic() < deadline:
                 ok = inbox.wait_for(lambda s: wanted <= {leaf_key(key) for key, _ in s}, 0.25)
                 exited = any(p.poll() is not None for p in procs.values())
-            got = {leaf_key(key) for key in inbox.keys()}
+            got = {leaf_key(key) for key in inbox.keys()}  # noqa: SIM118 (a method of Inbox)
         if not ok:
             for log in logs.values():
                 log.flush()

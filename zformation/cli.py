@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
+from zformation.config import Config
 from zformation.errors import ConfigError, RunLogError
 from zformation.net.endpoints import NetOptions
 from zformation.nodes import status
@@ -92,11 +93,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="figure path (default beside the run log)")
     p.add_argument("--json", action="store_true",
                    help="status events and the summary as JSON lines on stdout")
+    p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="also serve the fleet live to Foxglove on ws://127.0.0.1:PORT "
+                        "(default 8765)")
+
+    p = sub.add_parser("view", help="serve a running fleet live to Foxglove (WebSocket)")
+    _config_args(p)
+    _net_args(p)
+    p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on")
 
     p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
     _config_args(p)
-    p.add_argument("--delay", default="0,50,100,200,400,800", help="delays [ms], comma-separated")
-    p.add_argument("--loss", default="0,0.1,0.3,0.5", help="loss fractions, comma-separated")
+    p.add_argument("--delay", default="0,50ms,100ms,200ms,400ms,800ms",
+                   help="delays with a unit as in [links] (400ms, 0.4s), comma-separated")
+    p.add_argument("--loss", default="0,0.1,0.3,0.5",
+                   help="loss fractions or percentages (10%%), comma-separated")
     p.add_argument("--compensation", default="none", help="none,extrapolate")
     p.add_argument("--seeds", type=int, default=1, help="seeds per grid point")
     p.add_argument("--out", required=True, help="output directory")
@@ -128,6 +140,14 @@ def default_run_path(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
+def foxglove_hint(config: Config, out: Path) -> str:
+    """How to open the run log in Foxglove (or why it has nothing for it)."""
+    if not config.viewer.enabled:
+        return "viewer channels off ([viewer] enabled = false): nothing for Foxglove"
+    return (f"to see the run: open {out} in Foxglove (Open local file; layout "
+            "docs/foxglove_layout.json) or PlotJuggler; README 'See a run in Foxglove'")
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
@@ -143,6 +163,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
           f"{elapsed:.2f} s)")
     log = read_run_log(out)
     print(format_summary(compute_metrics(log)))
+    print(foxglove_hint(config, out))
     if args.plot:
         from zformation.analysis.plots import plot_run
 
@@ -223,6 +244,19 @@ def cmd_record(args: argparse.Namespace) -> int:
         return RecorderNode(config, bus, Path(args.out), stop).run()
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.nodes.common import open_bus, stop_event
+    from zformation.nodes.view import ViewNode
+
+    config = load_config(args.config, args.overrides)
+    if not 0 <= args.port < 65536:
+        raise ConfigError("--port", f"must be a TCP port (0..65535), got {args.port}")
+    stop = stop_event()
+    with open_bus(config, _net_options(args), "view") as bus:
+        return ViewNode(config, bus, args.host, args.port, stop).run()
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
@@ -236,8 +270,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()
+    if args.view is not None and not 0 < args.view < 65536:
+        raise ConfigError("--view", f"must be a TCP port (1..65535), got {args.view}")
     code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
-                    stop).run()
+                    stop, args.view).run()
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1
@@ -253,27 +289,53 @@ def cmd_launch(args: argparse.Namespace) -> int:
     print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
     print(format_summary(metrics))
     print(f"figure: {figure}")
+    print(foxglove_hint(config, out))
     return code
 
 
-def _numbers(text: str, key: str) -> list[float]:
+def _items(text: str, key: str) -> list[str]:
+    items = [v.strip() for v in text.split(",") if v.strip()]
+    if not items:
+        raise ConfigError(key, f"needs comma-separated values, got {text!r}")
+    return items
+
+
+def _bare_number(text: str) -> float | None:
     try:
-        values = [float(v) for v in text.split(",") if v.strip()]
+        return float(text)
     except ValueError:
-        raise ConfigError(key, f"needs comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 for v in values):
-        raise ConfigError(key, f"needs non-negative numbers, got {text!r}")
-    return values
+        return None
+
+
+def _delays_ms(text: str) -> list[float]:
+    """--delay as [links] delay reads it ("400ms", "0.4s"). A bare number other than 0 is
+    refused: [links] reads it as seconds, and this option used to read milliseconds."""
+    from zformation.net.units import parse_duration
+
+    out = []
+    for item in _items(text, "--delay"):
+        number = _bare_number(item)
+        if number is not None and number != 0.0:
+            raise ConfigError("--delay", f"{item!r} has no unit: write {item}ms, or seconds "
+                                         f"as {item}s (the units of [links] delay)")
+        out.append(0.0 if number is not None else 1e3 * parse_duration(item, "--delay"))
+    return out
+
+
+def _losses(text: str) -> list[float]:
+    """--loss as [links] loss reads it: fractions (0.1) or percentages ("10%")."""
+    from zformation.net.units import parse_probability
+
+    return [parse_probability(item if _bare_number(item) is None else _bare_number(item),
+                              "--loss") for item in _items(text, "--loss")]
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from zformation.analysis.plots import plot_sweep
     from zformation.analysis.sweep import run_sweep
 
-    delays = _numbers(args.delay, "--delay")
-    losses = _numbers(args.loss, "--loss")
-    if any(v > 1 for v in losses):
-        raise ConfigError("--loss", "loss fractions must be in [0, 1]")
+    delays = _delays_ms(args.delay)
+    losses = _losses(args.loss)
     comps = [c.strip() for c in args.compensation.split(",") if c.strip()]
     if not comps or any(c not in ("none", "extrapolate") for c in comps):
         raise ConfigError("--compensation", "must be none and/or extrapolate")
@@ -346,7 +408,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
-            "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch,
+            "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch, "view": cmd_view,
             "router": cmd_router, "impair": cmd_impair,
             "sweep": cmd_sweep}
 

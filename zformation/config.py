@@ -49,7 +49,7 @@ from zformation.net.endpoints import check_endpoint
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation")
+            "runtime", "links", "formation", "viewer")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -160,6 +160,18 @@ class RuntimeConfig:
 
 
 @dataclass(frozen=True)
+class ViewerConfig:
+    """The Foxglove/PlotJuggler channels of the run log (zformation/viz/viewer.py)."""
+
+    enabled: bool = True
+    rate: float | None = None  # Hz of /viz/tf and /plot/*: None = every control tick
+    scene_rate: float = 2.0  # Hz of /viz/scene (neighbour graph, trails)
+    trail: float = 10.0  # s of trail behind each robot
+    max_edges: int = 1000  # neighbour-graph lines drawn, at most (the shortest)
+    max_pairs: int = 100  # d_ij plotted, at most (the first judged pairs)
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: ScenarioConfig
     control: ControlConfig
@@ -170,6 +182,7 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     links: LinksConfig = field(default_factory=LinksConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
+    viewer: ViewerConfig = field(default_factory=ViewerConfig)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -205,6 +218,7 @@ class Config:
             "network": _drop_none(asdict(self.network)),
             "runtime": _drop_none(asdict(self.runtime)),
             "links": _links_to_dict(self.links),
+            "viewer": _drop_none(asdict(self.viewer)),
         }
         if self.formation.is_template:
             out["formation"] = _drop_none(asdict(self.formation))
@@ -435,6 +449,21 @@ _RUNTIME: dict[str, Parser] = {
     "lockstep_timeout": POSITIVE,
 }
 
+def boolean(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(key, f"must be true or false, got {_show(value)}")
+    return value
+
+
+_VIEWER: dict[str, Parser] = {
+    "enabled": boolean,
+    "rate": POSITIVE,
+    "scene_rate": POSITIVE,
+    "trail": NON_NEGATIVE,
+    "max_edges": integer(0),
+    "max_pairs": integer(0),
+}
+
 _FORMATION: dict[str, Parser] = {
     "shape": string(SHAPES),
     "spacing": POSITIVE,
@@ -452,6 +481,7 @@ TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
     "network": (NetworkConfig, _NETWORK),
     "runtime": (RuntimeConfig, _RUNTIME),
     "formation": (FormationConfig, _FORMATION),
+    "viewer": (ViewerConfig, _VIEWER),
 }
 
 
@@ -539,6 +569,16 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
     return tuple(out)
 
 
+def _viewer(raw: Any, control_rate: float) -> ViewerConfig:
+    v = parse_section(ViewerConfig, raw, "viewer", _VIEWER)
+    for key in ("rate", "scene_rate"):
+        rate = getattr(v, key)
+        if rate is not None and rate > control_rate:
+            raise ConfigError(f"viewer.{key}", f"must be at most control.rate "
+                                               f"({control_rate:g} Hz), got {rate:g}")
+    return v
+
+
 def _formation(raw: Any) -> FormationConfig:
     f = parse_section(FormationConfig, raw, "formation", _FORMATION)
     if f.shape is not None and f.offsets:
@@ -553,12 +593,10 @@ def parse_config(raw: dict) -> Config:
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
         raise ConfigError(unknown[0], "unknown section")
-    for name in ("scenario", "control", "world"):
-        if name not in raw:
-            raise ConfigError(name, f"missing section [{name}]")
-    scenario = parse_section(ScenarioConfig, raw["scenario"], "scenario", _SCENARIO)
-    control = _control(raw["control"])
-    world = _world(raw["world"], control.rate)
+    # a section left out takes all its defaults
+    scenario = parse_section(ScenarioConfig, raw.get("scenario", {}), "scenario", _SCENARIO)
+    control = _control(raw.get("control", {}))
+    world = _world(raw.get("world", {}), control.rate)
     if "robots" in raw and "fleet" in raw:
         raise ConfigError("fleet", "give either [[robots]] or [fleet], not both")
     if "fleet" in raw:
@@ -574,7 +612,8 @@ def parse_config(raw: dict) -> Config:
         network=parse_section(NetworkConfig, raw.get("network", {}), "network", _NETWORK),
         runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
-        formation=formation)
+        formation=formation,
+        viewer=_viewer(raw.get("viewer", {}), control.rate))
     cell = config.runtime.cell_side(control.interaction_range)
     if cell < control.interaction_range:
         raise ConfigError("runtime.cell_size", f"must be at least control.interaction_range "

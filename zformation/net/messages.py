@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import zlib
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 
@@ -76,6 +76,14 @@ def _vector(value: Any, length: int, key: str) -> tuple[float, ...]:
     return tuple(out)
 
 
+def _vec2(value: Any, key: str) -> tuple[float, float]:
+    return cast(tuple[float, float], _vector(value, 2, key))
+
+
+def _vec3(value: Any, key: str) -> tuple[float, float, float]:
+    return cast(tuple[float, float, float], _vector(value, 3, key))
+
+
 def decode_obstacle(d: Any) -> Obstacle:
     if not isinstance(d, dict):
         raise MessageError("bad_obstacle")
@@ -132,7 +140,7 @@ class Sense:
                 isinstance(m, int) and not isinstance(m, bool) and m >= 0 for m in members):
             raise MessageError("bad_field", "members")
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
-                   _vector(o.get("pose"), 3, "pose"), _obstacles(o), clock, tuple(members))
+                   _vec3(o.get("pose"), "pose"), _obstacles(o), clock, tuple(members))
 
 
 CRC_TAIL = b"\xa3crc\xc4\x04"  # msgpack of the key "crc" and a 4-byte bin header
@@ -178,8 +186,8 @@ class State:
         if fast is not None:
             return fast
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
-                   _vector(o.get("pose"), 3, "pose"), _obstacles(o),
-                   _vector(o.get("velocity"), 2, "velocity"), _number(o, "stamp"))
+                   _vec3(o.get("pose"), "pose"), _obstacles(o),
+                   _vec2(o.get("velocity"), "velocity"), _number(o, "stamp"))
 
 
 def _plain_state(o: dict) -> State | None:
@@ -196,7 +204,8 @@ def _plain_state(o: dict) -> State | None:
     floats = (t, stamp, *pose, *velocity)
     if not all(type(x) is float and math.isfinite(x) for x in floats):
         return None
-    return State(rid, tick, t, seq, tuple(pose), (), tuple(velocity), stamp)
+    return State(rid, tick, cast(float, t), seq, (pose[0], pose[1], pose[2]), (),
+                 (velocity[0], velocity[1]), cast(float, stamp))
 
 
 @dataclass(frozen=True)
@@ -216,7 +225,7 @@ class Command:
     def decode(cls, data: bytes) -> Command:
         o = unpack(data)
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
-                   _vector(o.get("cmd"), 2, "cmd"))
+                   _vec2(o.get("cmd"), "cmd"))
 
 
 @dataclass(frozen=True)
@@ -243,7 +252,7 @@ class Truth:
             if isinstance(i, bool) or not isinstance(i, int):
                 raise MessageError("bad_field", "ids")
         return cls(_integer(o, "tick"), _number(o, "t"), tuple(ids),
-                   tuple(_vector(p, 3, "poses") for p in poses))
+                   tuple(_vec3(p, "poses") for p in poses))
 
 
 def encode_obstacles(obstacles: tuple[Obstacle, ...]) -> bytes:

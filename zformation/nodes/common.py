@@ -11,6 +11,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from zformation.config import Config
 from zformation.net import keys
@@ -25,7 +26,7 @@ class Item:
     key: str
     payload: bytes = b""
     alive: bool | None = None  # set for liveliness changes
-    handler: Callable[[Item], object] | None = None
+    handler: Callable[[Item], Any] | None = None
 
 
 class Inbox:
@@ -87,7 +88,7 @@ def stop_event() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so that a node can finish cleanly."""
     event = threading.Event()
 
-    def handler(signum, frame) -> None:
+    def handler(signum: int, frame: object) -> None:
         event.set()
 
     signal.signal(signal.SIGINT, handler)

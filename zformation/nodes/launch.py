@@ -1,7 +1,8 @@
 """`zformation launch`: the main job, as separate OS processes.
 
 Starts a Zenoh router (the default routed star; with a peer mesh the world is the hub),
-the world, waits for the listener, then the recorder and one process per robot;
+the world, waits for the listener, then the recorder (and with --view the live Foxglove
+view, stopped first at the end) and one process per robot;
 shows progress (simulated time, robots alive); stops everything cleanly at the end or
 on Ctrl-C/SIGTERM (the recorder last, so that the file is finalised); then prints the
 analysis summary and writes the figure.
@@ -19,6 +20,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from tqdm import tqdm
 
 from zformation.config import Config
 from zformation.net import keys
@@ -58,9 +61,9 @@ def _endpoint_ready(endpoint: str, timeout: float) -> bool:
 
 class Launcher:
     def __init__(self, config: Config, config_args: list[str], options: NetOptions, out: Path,
-                 clock: str, stop: threading.Event):
+                 clock: str, stop: threading.Event, view_port: int | None = None):
         self.config, self.config_args, self.options = config, config_args, options
-        self.out, self.clock, self.stop = out, clock, stop
+        self.out, self.clock, self.stop, self.view_port = out, clock, stop, view_port
         self.children: list[Child] = []
         self.inbox = Inbox()
 
@@ -114,6 +117,8 @@ class Launcher:
             self.shutdown()
             return 1
         self.spawn("recorder", ["record", "--out", str(self.out)])
+        if self.view_port is not None:
+            self.spawn("view", ["view", "--port", str(self.view_port)])
         for rid in self.config.ids:
             self.spawn(f"robot {rid}", ["robot", "--id", str(rid), "--expect-recorder"])
         with Bus(zenoh_config(self.config.network, self.options, "launch")) as bus:
@@ -125,14 +130,22 @@ class Launcher:
         return code
 
     def supervise(self, world: Child) -> int:
+        """Follow the run (a progress bar on a terminal, else a line every 5 s) until the
+        world exits."""
+        duration = self.config.scenario.duration
+        with tqdm(total=duration, bar_format="{l_bar}{bar}| t = {n:.1f}/{total:g} s",
+                  file=sys.stderr, disable=not sys.stderr.isatty()) as bar:
+            return self._follow(world, bar)
+
+    def _follow(self, world: Child, bar: tqdm) -> int:
         alive: set[str] = set()
         t_sim = 0.0
         report = Deadline(0.0)
-        interactive = sys.stderr.isatty()
         duration = self.config.scenario.duration
         n = len(self.config.ids)
         while world.process.poll() is None:
             if self.stop.is_set():
+                bar.close()
                 say("launch", "interrupted: stopping every process")
                 return 130
             item = self.inbox.get(0.2)
@@ -143,15 +156,14 @@ class Launcher:
                     with contextlib.suppress(MessageError):
                         t_sim = max(t_sim, Truth.decode(item.payload).t)
                 item = self.inbox.get_nowait()
-            if report.passed():
-                line = f"t = {t_sim:6.2f} / {duration:g} s   robots alive {len(alive)}/{n}"
-                if interactive:
-                    print(f"\r{line}", end="", file=sys.stderr, flush=True)
-                else:
-                    say("launch", line)
-                report = Deadline(0.5 if interactive else 5.0)
-        if interactive:
-            print(file=sys.stderr)
+            if not bar.disable:
+                bar.update(min(t_sim, duration) - bar.n)
+                bar.set_description_str(f"robots alive {len(alive)}/{n}", refresh=False)
+            elif report.passed():
+                say("launch", f"t = {t_sim:6.2f} / {duration:g} s   robots alive "
+                              f"{len(alive)}/{n}")
+                report = Deadline(5.0)
+        bar.close()
         if world.process.returncode != 0:
             say("launch", f"the world exited with status {world.process.returncode}")
             return 1
@@ -160,6 +172,9 @@ class Launcher:
     def shutdown(self) -> None:
         """Let robots and the recorder finish; then SIGTERM stragglers, the recorder last
         but for the router, which carries its messages."""
+        for c in self.children:
+            if c.role == "view" and c.process.poll() is None:
+                _signal(c, signal.SIGTERM)  # it would serve on: nothing to wait for
         recorder = [c for c in self.children if c.role == "recorder"]
         router = [c for c in self.children if c.role == "router"]
         others = [c for c in self.children if c.role not in ("recorder", "router")]

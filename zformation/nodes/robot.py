@@ -10,6 +10,8 @@ rings inside Zenoh and only the latest of each is read, at a sense.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
+from typing import Any
 
 from zformation.config import Config
 from zformation.net import keys
@@ -27,10 +29,11 @@ class CellFeed:
     """The subscriptions to the state cells a robot listens to, through the inbox (one
     handler per cell) or, when coalescing, into rings drained at a sense."""
 
-    def __init__(self, bus: Bus, fleet: str, inbox: Inbox, handle_state, capacity: int):
+    def __init__(self, bus: Bus, fleet: str, inbox: Inbox,
+                 handle_state: Callable[[bytes, Cell, int | None], list[Out]], capacity: int):
         self.bus, self.fleet, self.inbox = bus, fleet, inbox
         self.handle_state, self.capacity = handle_state, capacity
-        self.subs: dict[Cell, object] = {}
+        self.subs: dict[Cell, Any] = {}  # a callback subscriber, or a ring (Pending)
         self.ring = False
 
     def sync(self, wanted: frozenset[Cell], ring: bool) -> None:
@@ -48,12 +51,15 @@ class CellFeed:
             self.bus.undeclare(handle)
         self.subs = keep
 
-    def _declare(self, cell: Cell):
+    def _declare(self, cell: Cell) -> Any:
         expr = keys.cell_states(self.fleet, cell)
         if self.ring:
             return self.bus.subscribe_ring(expr, self.capacity)
-        return self.bus.subscribe(expr, self.inbox.sink(
-            lambda item, cell=cell: self.handle_state(item.payload, cell, sender(item.key))))
+
+        def handle(item: Item) -> list[Out]:
+            return self.handle_state(item.payload, cell, sender(item.key))
+
+        return self.bus.subscribe(expr, self.inbox.sink(handle))
 
     def latest(self) -> list[tuple[bytes, Cell, int | None]]:
         """Ring mode: the latest state per key that came since the last call."""
@@ -121,7 +127,8 @@ class RobotNode:
                 batch.append(item)
                 item = self.inbox.get_nowait()
             for item in self._newest_sense_only(batch):
-                self.publish(item.handler(item))
+                if item.handler is not None:
+                    self.publish(item.handler(item))
             self.publish(core.on_timer())
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, self.role)
@@ -165,7 +172,7 @@ class RobotNode:
         relies on it), then publish what it returned."""
         self.feed.sync(self.core.cells, self.core.coalesce)
         for out in outs or ():
-            if out.leaf == "state":
+            if out.leaf == "state" and out.cell is not None:
                 key = keys.state_key(self.fleet, self.id, out.cell)
                 self.bus.publisher(key, express=STATE_EXPRESS)
             else:

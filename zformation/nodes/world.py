@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import World
+from zformation.sim.world import Reading, World
 
 RESEND_AFTER = 0.25  # s without a command in lockstep before the sense is sent again
 END_GRACE = 0.3  # s between the "end" event and closing the session
@@ -85,7 +86,7 @@ class WorldNode:
             self.bus.publisher(keys.world_key(self.fleet, leaf))
         self.bus.token(keys.alive_key(self.fleet, "world"))
 
-    def publish_event(self, kind: str, robot_id: int | None = None, **detail) -> None:
+    def publish_event(self, kind: str, robot_id: int | None = None, **detail: object) -> None:
         """Publish an event; joins and leaves before the run starts (the recorder may not
         be up yet) wait, and go out just before the "start" event."""
         event = Event(self.world.t, kind, robot_id, detail)
@@ -167,13 +168,14 @@ class WorldNode:
         self.last_command_at[cmd.id] = now
         self.stopped_by_watchdog.discard(cmd.id)
 
-    def drain(self, until: Deadline, done=None) -> None:
+    def drain(self, until: Deadline, done: Callable[[], bool] | None = None) -> None:
         """Handle inbox items until the deadline, or until done() becomes true."""
         while done is None or not done():
             item = self.inbox.get(until.left()) if not until.passed() else self.inbox.get_nowait()
             if item is None:
                 return
-            item.handler(item)
+            if item.handler is not None:
+                item.handler(item)
 
     # -- the run --------------------------------------------------------------------------
     def wait_for_fleet(self) -> bool:
@@ -200,7 +202,7 @@ class WorldNode:
         knows every sensed pose, and so every robot's cell)."""
         readings = self.world.sense()
         offset = self.config.control.offset
-        cell = {rid: pose_cell(readings[self.world.index(rid)].pose, offset, self.side)
+        cell = {rid: pose_cell(readings[self.world.index(rid)].pose.tolist(), offset, self.side)
                 for rid in members}
         in_cell: dict = {}
         for rid in members:
@@ -211,7 +213,7 @@ class WorldNode:
         return {rid: self.sense_payload(rid, self.readings[rid], self.heard[rid])
                 for rid in members}
 
-    def sense_payload(self, rid: int, reading, members: tuple[int, ...]) -> bytes:
+    def sense_payload(self, rid: int, reading: Reading, members: tuple[int, ...]) -> bytes:
         return Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
                      reading.obstacles, self.clock, members).encode()
 
@@ -268,7 +270,7 @@ class WorldNode:
                      encode_obstacles(self.config.obstacles))
         say("world", f"{self.clock} run of {self.config.scenario.duration:g} s with robots "
                      f"{sorted(self.alive)}")
-        for event in self.early_events:
+        for event in self.early_events or ():
             self.bus.put(keys.world_key(self.fleet, "events"), event.encode())
         self.early_events = None
         self.publish_event("start", None, clock=self.clock, robots=sorted(self.alive))
@@ -323,7 +325,7 @@ class WorldNode:
                 if resend.passed():
                     self.resend_senses(members)
                     resend = Deadline(RESEND_AFTER)
-                self.drain(resend, lambda m=members: not self.waiting_for(m))
+                self.drain(resend, lambda: not self.waiting_for(members))  # noqa: B023
             if self.stop.is_set():
                 return False
             self.world.inputs[:] = 0.0
@@ -366,7 +368,7 @@ class WorldNode:
         dt_physics = self.dt / steps
         start = time.monotonic()
         phases = self.sense_phases()
-        order = sorted(phases, key=phases.get)
+        order = sorted(phases, key=lambda rid: phases[rid])
         for tick in range(self.config.ticks):
             self.tick = tick
             base = start + tick * self.dt
@@ -409,7 +411,7 @@ class WorldNode:
         self.advance(self.dt, self.config.substeps)
         self.world.t = (self.tick + 1) * self.dt
 
-    def send_sense(self, rid: int, reading) -> None:
+    def send_sense(self, rid: int, reading: Reading) -> None:
         payload = self.sense_payload(rid, reading, ())
         self.sent_at[(rid, self.tick)] = time.monotonic()
         self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
