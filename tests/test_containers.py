@@ -485,6 +485,7 @@ def test_tls_container_without_a_valid_certificate_cannot_join(tls_fleet, tmp_pa
     done = fleet.run(f"intruder-{case.replace(' ', '-')}", "--network", fleet.network,
                      "-e", "RUST_LOG=warn", *mounts, IMAGE,
                      "robot", "/configs/paper_fig5.toml", "--id", "1",
+                     "--set", "runtime.join_timeout=1",  # a client retries this long
                      "--zenoh-config", "/etc/zformation/c.json",
                      "--mode", "client", "--connect", "tls/router:7447")
     out = done.stdout + done.stderr

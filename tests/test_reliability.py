@@ -287,6 +287,7 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
         assert robot_tokens == {f"zf/{FLEET}/alive/robot/{i}" for i in IDS}, robot_tokens
         assert world.wait(5) == -signal.SIGKILL
 
+        time.sleep(0.5)  # a window with no world at all, to watch for commands in
         again = processes.start(zf("world", FIG5, "--clock", clock, *sets,
                                    "--connect", endpoint(free_port)), "world again")
         back_at = obs.wait_for("a new world's token", lambda: next(

@@ -359,8 +359,11 @@ def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port,
     ws_port = free_tcp_port()
     sets = ["--set", "scenario.duration=8", *net_set(free_port)]
     view = processes.start(zf("view", FIG5, "--port", ws_port, *sets), "view")
+    # the fleet (its router, which launch starts) is not there yet: waited for, saying so
+    view.wait_line(r"no router at tcp/127.0.0.1:\d+ yet: waiting", STARTUP)
+    launch = processes.start(zf("launch", FIG5, "--clock", "realtime", "--out",
+                                tmp_path / "rt.mcap", *sets), "launch", cwd=tmp_path)
     view.wait_line(rf"serving fleet {FLEET} on ws://127.0.0.1:{ws_port}", STARTUP)
-    view.wait_line(r"waiting for fleet paper \(no world yet\)", STARTUP)
     wait_listening(ws_port, STARTUP)
     validators: dict[str, jsonschema.Validator] = {}
     seen: dict[str, int] = defaultdict(int)
@@ -368,8 +371,6 @@ def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port,
     with connect(f"ws://127.0.0.1:{ws_port}", open_timeout=10, max_size=None,
                  subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"]) as ws:
         client = FoxgloveClient(ws)
-        launch = processes.start(zf("launch", FIG5, "--clock", "realtime", "--out",
-                                    tmp_path / "rt.mcap", *sets), "launch", cwd=tmp_path)
         view.wait_line(r"the world is up", STARTUP)
         deadline = time.monotonic() + 40.0
         while time.monotonic() < deadline and not (

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -21,6 +22,7 @@ from zformation.errors import ConfigError
 from zformation.net.endpoints import NetOptions, check_endpoint
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
+OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 
 def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zenoh.Config:
@@ -123,12 +125,23 @@ class Requests:
 class Bus:
     """One Zenoh session of a node; a context manager that undeclares everything on exit."""
 
-    def __init__(self, config: zenoh.Config):
+    def __init__(self, config: zenoh.Config, wait: float = 0.0,
+                 waiting: Callable[[], None] | None = None):
+        """Open a session; a client with no router to reach yet tries again every
+        OPEN_RETRY s for up to `wait` s (calling `waiting()` once), as a peer would wait."""
         _log_from_env()
-        try:
-            self._session = zenoh.open(config)
-        except Exception as exc:
-            raise ConnectionError(f"cannot open a Zenoh session: {exc}") from None
+        deadline = time.monotonic() + wait
+        while True:
+            try:
+                self._session = zenoh.open(config)
+                break
+            except Exception as exc:  # zenoh reports an unreachable router as ZError
+                if time.monotonic() + OPEN_RETRY > deadline:
+                    raise ConnectionError(f"cannot open a Zenoh session: {exc}") from None
+                if waiting is not None:
+                    waiting()
+                    waiting = None
+                time.sleep(OPEN_RETRY)
         self._declared: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.sent = 0  # messages published through this bus

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -113,7 +114,13 @@ def sync_with_recorder(bus: Bus, fleet: str, role: str) -> None:
 
 
 def open_bus(config: Config, options: NetOptions, role: str) -> Bus:
-    return Bus(zenoh_config(config.network, options, role))
+    """The node's session; a client started before its router waits for it (saying so)
+    up to runtime.join_timeout, as a peer would."""
+    zconfig = zenoh_config(config.network, options, role)
+    endpoints = ", ".join(json.loads(zconfig.get_json("connect/endpoints")))
+    return Bus(zconfig, wait=config.runtime.join_timeout,
+               waiting=lambda: say(role, f"no router at {endpoints} yet: waiting up to "
+                                         f"{config.runtime.join_timeout:g} s"))
 
 
 class Deadline:
