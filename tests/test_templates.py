@@ -25,7 +25,8 @@ from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml"))
+UNREACHABLE = {"planner_door"}  # by design: its goal is behind a door too narrow (test_planner)
+SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml") if p.stem not in UNREACHABLE)
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from zformation.errors import ConfigError
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation")
+            "runtime", "links", "formation", "planner")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -121,6 +121,18 @@ class FormationConfig:
 
 
 @dataclass(frozen=True)
+class PlannerConfig:
+    """A planned reference p_r (beyond the paper; zformation.control.planner)."""
+
+    kind: str = "none"  # "none": p_r is goal/waypoints, as in the paper; "path": planned
+    inflation: float | None = None  # m; None: formation radius + robot radius + margin
+    margin: float = 0.5
+    lookahead: float | None = None  # m; None: x_max / c1_gamma + formation radius
+    stall_time: float = 5.0  # s without progress along the path before a replan
+    unknown: tuple[int, ...] = ()  # indices of obstacles with known = false
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: ScenarioConfig
     control: ControlConfig
@@ -131,6 +143,12 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     links: LinksConfig = field(default_factory=lambda: parse_links(None))
     formation: FormationConfig = field(default_factory=FormationConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+
+    @property
+    def known_obstacles(self) -> tuple[Obstacle, ...]:
+        """The planner's map: obstacles not marked known = false."""
+        return tuple(o for k, o in enumerate(self.obstacles) if k not in self.planner.unknown)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -153,13 +171,17 @@ class Config:
             "control": _drop_none(asdict(self.control)),
             "world": asdict(self.world),
             "robots": [{"id": r.id, "pose": list(r.pose)} for r in self.robots],
-            "obstacles": [o.to_dict() for o in self.obstacles],
+            "obstacles": [o.to_dict() | ({"known": False} if k in self.planner.unknown else {})
+                          for k, o in enumerate(self.obstacles)],
             "network": _drop_none(asdict(self.network)),
             "runtime": asdict(self.runtime),
             "links": _links_to_dict(self.links),
         }
         if self.formation.shape is not None or self.formation.offsets:
             out["formation"] = _drop_none(asdict(self.formation))
+        if self.planner.kind != "none":
+            out["planner"] = _drop_none(asdict(self.planner))
+            del out["planner"]["unknown"]
         return json.loads(json.dumps(out))
 
     def to_json(self) -> str:
@@ -396,12 +418,19 @@ def _random_layout(rng: np.random.Generator, count: int, side: float, min_gap: f
     return points
 
 
-def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
+def _obstacles(raw: Any) -> tuple[tuple[Obstacle, ...], tuple[int, ...]]:
+    """The obstacles, and the indices of those with known = false (not on the planner's map)."""
     if not isinstance(raw, list):
         raise ConfigError("obstacles", "must be an array of tables ([[obstacles]])")
     out: list[Obstacle] = []
+    unknown: list[int] = []
     for k, item in enumerate(raw):
         t = _Table(item, f"obstacles[{k}]")
+        known = t.get("known", True)
+        if not isinstance(known, bool):
+            raise ConfigError(t.key("known"), f"must be true or false, got {_show(known)}")
+        if not known:
+            unknown.append(k)
         kind = t.string("type", None, ("circle", "segment", "polygon"))
         if kind is None:
             raise ConfigError(t.key("type"), "is required (circle, segment or polygon)")
@@ -421,7 +450,7 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
             out.append(Polygon(tuple(_vector(v, 2, f"{t.key('vertices')}[{i}]")
                                      for i, v in enumerate(vertices))))
         t.done()
-    return tuple(out)
+    return tuple(out), tuple(unknown)
 
 
 def _network(raw: dict) -> NetworkConfig:
@@ -491,6 +520,19 @@ def _formation(raw: dict) -> FormationConfig:
     return FormationConfig(shape=shape, spacing=spacing, offsets=offsets)
 
 
+def _planner(raw: dict, unknown: tuple[int, ...]) -> PlannerConfig:
+    t = _Table(raw, "planner")
+    out = PlannerConfig(
+        kind=t.string("kind", "none", ("none", "path")),
+        inflation=t.number("inflation", None, low=0.0),
+        margin=t.number("margin", 0.5, low=0.0),
+        lookahead=t.number("lookahead", None, low=0.0, low_open=True),
+        stall_time=t.number("stall_time", 5.0, low=0.0, low_open=True),
+        unknown=unknown)
+    t.done()
+    return out
+
+
 def parse_config(raw: dict) -> Config:
     """Validate a TOML-shaped dict into a Config; raises ConfigError naming the key."""
     unknown = sorted(set(raw) - set(SECTIONS))
@@ -511,9 +553,10 @@ def parse_config(raw: dict) -> Config:
     if not robots:
         raise ConfigError("robots", "the fleet is empty: list [[robots]] or set [fleet] count")
     formation = _formation(raw["formation"]) if "formation" in raw else FormationConfig()
+    obstacles, unknown = _obstacles(raw.get("obstacles", []))
     config = Config(
         scenario=scenario, control=control, world=world, robots=robots,
-        obstacles=_obstacles(raw.get("obstacles", [])),
+        obstacles=obstacles, planner=_planner(raw.get("planner", {}), unknown),
         network=_network(raw.get("network", {})),
         runtime=_runtime(raw.get("runtime", {})),
         links=parse_links(raw.get("links")),

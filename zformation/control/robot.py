@@ -14,6 +14,7 @@ from zformation.config import Config
 from zformation.control.formation import desired_sigma_distances
 from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import obstacle_push, robot_velocity
+from zformation.control.planner import Reference, fleet_view
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 
 
@@ -71,6 +72,7 @@ class RobotController:
         self.integral = np.zeros(2)
         self.velocity = np.zeros(2)  # u_i last commanded, shared for delay compensation
         self._pushes = PushCache(config)
+        self.reference = Reference(config) if config.planner.kind == "path" else None
         sigma_d = desired_sigma_distances(config)
         row = config.ids.index(robot_id)
         self._d_alpha = (None if sigma_d is None
@@ -89,8 +91,11 @@ class RobotController:
             nbr_p = nbr_p + np.array([n.velocity for n in neighbours]) * ages[:, None]
         d_alpha = (None if self._d_alpha is None
                    else np.array([self._d_alpha[n.id] for n in neighbours], dtype=float))
+        goal = c.goal_at(t) if self.reference is None else self.reference.update(
+            t, *fleet_view([self.id, *(n.id for n in neighbours)], poses,
+                           [obstacles, *(n.obstacles for n in neighbours)], c.offset))
         u, self.integral = robot_velocity(p[0], self.integral, push[0], nbr_p, nbr_push,
-                                          c.goal_at(t), self.params, self.dt, d_alpha)
+                                          goal, self.params, self.dt, d_alpha)
         self.velocity = u
         return offset_velocity_to_unicycle(u[None, :], np.array([pose[2]]), c.offset,
                                            c.v_max, c.omega_max)[0]

@@ -17,10 +17,12 @@ import numpy as np
 from zformation.config import Config
 from zformation.control.formation import desired_sigma_distances
 from zformation.control.laws import control_update, neighbour_edges, obstacle_push
+from zformation.control.planner import Reference, fleet_view
 from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
 from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
+from zformation.net.plan_message import PlanMessage
 from zformation.net.receiver import Receiver, report_due
 from zformation.runlog import RunLogWriter
 from zformation.sim.collisions import CollisionMonitor
@@ -50,15 +52,19 @@ class _Fleet:
         self.integral = np.zeros((n, 2))
         self.velocity = np.zeros((n, 2))
         self.sigma_d = desired_sigma_distances(config)
+        self.reference = Reference(config) if config.planner.kind == "path" else None
 
-    def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float) -> np.ndarray:
+    def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float,
+             seen: list[tuple]) -> np.ndarray:
         c = self.config.control
         p = offset_point(poses, c.offset)
+        goal = c.goal_at(t) if self.reference is None else self.reference.update(
+            t, *fleet_view(list(self.config.ids), poses, seen, c.offset))
         closest = world.obstacles.closest_points(p, c.d_obstacle)
         push = obstacle_push(p, closest, visible, self.params)
         i_idx, j_idx = neighbour_edges(p, c.interaction_range)
         d_alpha = None if self.sigma_d is None else self.sigma_d[i_idx, j_idx]
-        u, self.integral = control_update(p, self.integral, push, i_idx, j_idx, c.goal_at(t),
+        u, self.integral = control_update(p, self.integral, push, i_idx, j_idx, goal,
                                           self.params, 1.0 / c.rate, d_alpha)
         self.velocity = u
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
@@ -93,6 +99,7 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
     monitor = CollisionMonitor(config, world.obstacles)
     links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
     report_every = max(1, int(round(config.control.rate)))
+    plan_key, planned = keys.world_key(fleet_name, "plan"), 0  # plans logged so far
     with RunLogWriter(out, config.to_json(), chunk_size=chunk_size) as log:
         log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
         for k in range(config.ticks + 1):
@@ -120,7 +127,11 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
             else:
                 poses = np.array([s.pose for s in senses])
                 world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
-                                          world, t)
+                                          world, t, [s.obstacles for s in senses])
+            reference = (controllers[0] if per_robot else fleet).reference
+            for plan in reference.plans[planned:] if reference is not None else ():
+                log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
+                planned += 1
             path = world.advance(dt, config.substeps)
             for event in monitor.check(path, t + dt):
                 log.write(events_key, seconds_to_ns(event.t), event.encode())

@@ -1,0 +1,63 @@
+"""`zf/<fleet>/world/plan`: the planner's path, for the log and viewers (never for control).
+
+Every robot computes its plan itself (``zformation.control.planner``); the world publishes
+the first plan once, the batch simulation every plan and replan its fleet made. Fields:
+``t``, ``cause`` ("start", "replan" or "stuck"), ``points`` [[x, y], …], ``reachable``,
+``note`` (why a target is unreachable, or why the fleet is stuck), ``inflation`` [m] and
+``obstacles`` (the map planned on).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from zformation.control.geometry import Obstacle
+from zformation.control.planner import Plan
+from zformation.net.messages import (
+    MAX_VERTICES,
+    VERSION,
+    MessageError,
+    _number,
+    _obstacles,
+    _vector,
+    pack,
+    unpack,
+)
+
+CAUSES = ("start", "replan", "stuck")
+MAX_POINTS = 64 * MAX_VERTICES
+
+
+@dataclass(frozen=True)
+class PlanMessage:
+    t: float
+    cause: str
+    points: tuple[tuple[float, float], ...]
+    reachable: bool
+    note: str
+    inflation: float
+    obstacles: tuple[Obstacle, ...]
+
+    @classmethod
+    def of(cls, plan: Plan) -> PlanMessage:
+        return cls(plan.t, plan.cause, tuple(map(tuple, plan.points.tolist())), plan.reachable,
+                   plan.note, plan.inflation, plan.obstacles)
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "t": self.t, "cause": self.cause,
+                     "points": [list(p) for p in self.points], "reachable": self.reachable,
+                     "note": self.note, "inflation": self.inflation,
+                     "obstacles": [o.to_dict() for o in self.obstacles]})
+
+    @classmethod
+    def decode(cls, data: bytes) -> PlanMessage:
+        o = unpack(data)
+        cause, points, note = o.get("cause"), o.get("points"), o.get("note")
+        if cause not in CAUSES:
+            raise MessageError("bad_field", "cause")
+        if not isinstance(points, list) or not 1 <= len(points) <= MAX_POINTS:
+            raise MessageError("bad_field", "points")
+        if not isinstance(o.get("reachable"), bool) or not isinstance(note, str):
+            raise MessageError("bad_field", "reachable/note")
+        return cls(_number(o, "t"), cause, tuple(_vector(p, 2, "points") for p in points),
+                   o["reachable"], note, _number(o, "inflation"), _obstacles(o))
