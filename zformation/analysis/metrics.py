@@ -15,12 +15,14 @@ import numpy as np
 from zformation.config import Config, parse_config
 from zformation.control.formation import desired_distances, offsets_for
 from zformation.control.geometry import ObstacleSet
-from zformation.net.messages import is_counts
+from zformation.net.messages import MessageError, is_counts
+from zformation.net.plan_message import PlanMessage
 from zformation.runlog import RunLog
 from zformation.sim.collisions import close_pairs
 
 ALL_PAIRS_LIMIT = 16
 CONVERGENCE_BAND = 0.05
+GOAL_BAND = 0.3  # m: the barycentre "at the goal"
 
 
 @dataclass
@@ -37,6 +39,8 @@ class Metrics:
     barycenter_error: float
     duration: float
     robots: int
+    time_to_goal: float | None = None  # first t after which p̄ stays within GOAL_BAND of it
+    plans: list[str] | None = None  # one line per zf/<fleet>/world/plan message
     links: dict[str, dict] | None = None  # "j->i": the last /links diagnostics of that link
     rejected: dict[str, dict[str, int]] | None = None  # process -> reason -> messages
 
@@ -123,8 +127,28 @@ def compute_metrics(log: RunLog) -> Metrics:
         barycenter_error=float(np.linalg.norm(barycentre - config.control.final_goal)),
         duration=float(times[-1]),
         robots=len(ids),
+        time_to_goal=time_to_goal(times, np.nanmean(xy, axis=1), config.control.final_goal),
+        plans=plan_lines(log),
         links=link_diagnostics(log),
         rejected=rejections(log))
+
+
+def time_to_goal(times: np.ndarray, barycentre: np.ndarray, goal: np.ndarray) -> float | None:
+    """First t after which the barycentre stays within GOAL_BAND of the final goal."""
+    away = np.flatnonzero(~(np.linalg.norm(barycentre - goal, axis=1) <= GOAL_BAND))
+    if not len(away):
+        return float(times[0])
+    return float(times[away[-1] + 1]) if away[-1] + 1 < len(times) else None
+
+
+def plan_lines(log: RunLog) -> list[str] | None:
+    """The planner's plans in the log, one summary line each (None: no planner)."""
+    lines = []
+    for _, items in log.topic("/world/plan"):
+        for _, data in items:
+            with contextlib.suppress(MessageError):
+                lines.append(PlanMessage.decode(data).summary())
+    return lines or None
 
 
 def rejections(log: RunLog) -> dict[str, dict[str, int]] | None:
@@ -226,6 +250,9 @@ def format_summary(m: Metrics) -> str:
         lines.append(f"min obstacle clearance: {m.min_obstacle_clearance:.3f} m")
     lines.append(f"collisions: {m.collisions}")
     lines.append(f"barycentre error at the end: {m.barycenter_error:.3f} m")
+    arrival = "never" if m.time_to_goal is None else f"{m.time_to_goal:.2f} s"
+    lines.append(f"time to goal (barycentre within {GOAL_BAND:g} m for good): {arrival}")
+    lines.extend(m.plans or ())
     if m.links:
         lines.append("links j->i: received, dropped %, duplicated, reordered, corrupted, "
                      "delay mean±std [ms], age of states used mean/p95/max [ms]")

@@ -266,8 +266,7 @@ class Reference:
     def _replan(self, t: float, bary: np.ndarray, detected: tuple[Obstacle, ...]) -> None:
         known = set(self.plan.obstacles)
         new = tuple(dict.fromkeys(o for o in detected if o not in known))
-        moved = np.linalg.norm(bary - self.plan.points[0]) > self.lookahead
-        if not new and not moved:  # nothing new to plan around: said once, checked later
+        if not new:  # nothing new to plan around: said once, checked again later
             if not self.stuck:
                 self.plans.append(Plan(t, "stuck", self.plan.points, self.plan.target_s,
                                        self.plan.reachable, "no progress and no obstacle the "

@@ -10,9 +10,10 @@ the first plan once, the batch simulation every plan and replan its fleet made. 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from zformation.control.geometry import Obstacle
-from zformation.control.planner import Plan
+from zformation.control.planner import Plan, initial_plan
 from zformation.net.messages import (
     MAX_VERTICES,
     VERSION,
@@ -23,6 +24,9 @@ from zformation.net.messages import (
     pack,
     unpack,
 )
+
+if TYPE_CHECKING:
+    from zformation.config import Config
 
 CAUSES = ("start", "replan", "stuck")
 MAX_POINTS = 64 * MAX_VERTICES
@@ -61,3 +65,15 @@ class PlanMessage:
             raise MessageError("bad_field", "reachable/note")
         return cls(_number(o, "t"), cause, tuple(_vector(p, 2, "points") for p in points),
                    o["reachable"], note, _number(o, "inflation"), _obstacles(o))
+
+    def summary(self) -> str:
+        """One line: what `zformation analyze` and the world print of a plan."""
+        where = " → ".join(f"({x:.2f}, {y:.2f})" for x, y in (self.points[0], self.points[-1]))
+        state = "reachable" if self.reachable else "UNREACHABLE"
+        return (f"plan at t = {self.t:.2f} s ({self.cause}): {where}, {len(self.points)} points, "
+                f"{state}{': ' + self.note if self.note else ''}")
+
+
+def first_plan(config: Config) -> PlanMessage | None:
+    """The plan every robot computes from the config, or None without a planner."""
+    return None if config.planner.kind == "none" else PlanMessage.of(initial_plan(config))

@@ -27,6 +27,7 @@ from zformation.net.messages import (
     Truth,
     encode_obstacles,
 )
+from zformation.net.plan_message import first_plan
 from zformation.net.zenoh_session import Bus
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 from zformation.sim.collisions import CollisionMonitor
@@ -202,6 +203,10 @@ class WorldNode:
             return 1
         self.bus.put(keys.world_key(self.fleet, "obstacles"),
                      encode_obstacles(self.config.obstacles))
+        plan = first_plan(self.config)  # every robot computes it too: this copy is for the log
+        if plan is not None:
+            self.bus.put(keys.world_key(self.fleet, "plan"), plan.encode())
+            say("world", plan.summary())
         say("world", f"{self.clock} run of {self.config.scenario.duration:g} s with robots "
                      f"{sorted(self.alive)}")
         for event in self.early_events:
