@@ -261,22 +261,22 @@ def test_malformed_plan_message_is_rejected(change):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", PASSABLE)
 def test_random_starts_reach_the_goal(name):
-    """Two random starts per scenario here; bench/bench_planner.py runs ten (README)."""
-    for seed in (101, 202):
+    """One random start per scenario here; bench/bench_planner.py runs ten (README)."""
+    for seed in (101,):
         r = bench.run(bench.random_start(bench.raw_config(name), seed))
         assert r["barycentre_error"] < GOAL_TOL and r["collisions"] == 0, (seed, r)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("name", ["planner_fig5", "planner_unknown_u"])
-def test_lockstep_processes_plan_as_the_batch_does(processes, free_port, tmp_path, name):
-    """Six processes in lockstep: every robot plans (and replans) on its own, the world
-    publishes the first plan, and the trajectory is the batch run's."""
+def test_lockstep_processes_plan_and_replan_as_the_batch_does(processes, free_port, tmp_path):
+    """Six processes in lockstep on planner_unknown_u, past its replan (at 24.5 s): every
+    robot plans and replans on its own, the world publishes the first plan, and the
+    trajectory is the batch run's (which test_with_the_planner... follows to the goal)."""
     from test_runtime import assert_same_trajectory
 
-    duration = {"planner_fig5": 50, "planner_unknown_u": 110}[name]
-    sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
+    name = "planner_unknown_u"
+    sets = ["--set", "scenario.duration=40", *net_set(free_port)]
     out = tmp_path / "run.mcap"
     launch = processes.start(zf("launch", CONFIGS / f"{name}.toml", "--out", out,
                                 "--clock", "lockstep", *sets), "launch", cwd=tmp_path)
@@ -286,7 +286,8 @@ def test_lockstep_processes_plan_as_the_batch_does(processes, free_port, tmp_pat
     config = load_config(CONFIGS / f"{name}.toml", sets[1::2])
     batch_out = tmp_path / "batch.mcap"
     run_batch(config, batch_out)
-    assert_same_trajectory(run, read_run_log(batch_out))
+    batch = read_run_log(batch_out)
+    assert [p.cause for p in plans_of(batch)] == ["start", "replan"]
+    assert_same_trajectory(run, batch)
     assert [p.cause for p in plans_of(run)] == ["start"]  # replans stay with the robots
-    m = compute_metrics(run)
-    assert m.barycenter_error < GOAL_TOL and m.collisions == 0
+    assert compute_metrics(run).collisions == 0

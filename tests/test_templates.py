@@ -25,8 +25,8 @@ from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-UNREACHABLE = {"planner_door"}  # by design: its goal is behind a door too narrow (test_planner)
-SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml") if p.stem not in UNREACHABLE)
+SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml")
+                   if not p.stem.startswith("planner_"))  # those: tests/test_planner.py
 
 
 @pytest.fixture(scope="module")

@@ -141,14 +141,19 @@ def time_to_goal(times: np.ndarray, barycentre: np.ndarray, goal: np.ndarray) ->
     return float(times[away[-1] + 1]) if away[-1] + 1 < len(times) else None
 
 
-def plan_lines(log: RunLog) -> list[str] | None:
-    """The planner's plans in the log, one summary line each (None: no planner)."""
-    lines = []
+def plan_messages(log: RunLog) -> list[PlanMessage]:
+    """The planner's plans in the log (zf/<fleet>/world/plan), malformed ones skipped."""
+    plans = []
     for _, items in log.topic("/world/plan"):
         for _, data in items:
             with contextlib.suppress(MessageError):
-                lines.append(PlanMessage.decode(data).summary())
-    return lines or None
+                plans.append(PlanMessage.decode(data))
+    return plans
+
+
+def plan_lines(log: RunLog) -> list[str] | None:
+    """One summary line per plan in the log (None: no planner)."""
+    return [plan.summary() for plan in plan_messages(log)] or None
 
 
 def rejections(log: RunLog) -> dict[str, dict[str, int]] | None:

@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Circle as CirclePatch  # noqa: E402
 from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 
-from zformation.analysis.metrics import judged_pairs, pair_distances  # noqa: E402
+from zformation.analysis.metrics import judged_pairs, pair_distances, plan_messages  # noqa: E402
 from zformation.config import parse_config  # noqa: E402
 from zformation.control.geometry import Circle, Polygon, Segment  # noqa: E402
 from zformation.runlog import RunLog  # noqa: E402
@@ -59,6 +59,10 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
         _draw_shape(ax_xy, xy[row], pairs)
     bary = np.nanmean(xy, axis=1)
     ax_xy.plot(bary[:, 0], bary[:, 1], "k--", lw=1, label="barycentre")
+    for n, plan in enumerate(p for p in plan_messages(log) if p.cause != "stuck"):
+        path = np.array(plan.points)
+        ax_xy.plot(path[:, 0], path[:, 1], ":", color="purple", lw=1.4,
+                   label="planned path (every plan)" if n == 0 else None)
     goal = config.control.final_goal
     for _, gx, gy in config.control.waypoints:
         ax_xy.plot(gx, gy, "x", color="black", ms=7)

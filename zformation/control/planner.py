@@ -14,9 +14,10 @@ planning algorithms." With ``[planner] kind = "path"`` the p_r of eq. (19) comes
   two lookaheads of its last value, and stops at the current target until the next
   waypoint's time comes (``control.waypoints`` keep their meaning).
 * **Replan.** When s has not grown by ``PROGRESS`` for ``stall_time`` while p̄ is away from
-  p_r (a local minimum: an obstacle the map did not have), the obstacles in the fleet's
-  shared states that the map lacks are added and the rest of the route is planned again
-  from p̄. With no new obstacle the stall is reported once, without a loop.
+  p_r (a local minimum: an obstacle the map did not have), the obstacles that the fleet's
+  shared states carried in the last RECENT seconds and the map lacks are added, and the
+  rest of the route is planned again from p̄. With no new obstacle the stall is reported
+  once, without a loop.
 
 Every robot runs a ``Reference`` on the same inputs: the config (the first plan), the
 simulated time t, and what the fleet shares each tick (poses, hence p̄, and detected
@@ -50,6 +51,7 @@ QUAD_SEGS = 4  # buffer arcs: 16 vertices per circle ...
 CIRCUMSCRIBE = 1.0 / math.cos(math.pi / (4 * QUAD_SEGS))  # ... grown to lie outside it
 GRAZE = 1e-3  # m: a path may touch the inflated map this deep (it runs along its edges)
 PROGRESS = 0.05  # m along the path that counts as progress
+RECENT = 1.0  # s: a replan adds the obstacles shared this long before it
 
 
 @dataclass(frozen=True)
@@ -209,6 +211,7 @@ class Reference:
         self.lookahead = lookahead(config)
         self.route = targets(config)
         self.plans: list[Plan] = []
+        self._recent: dict[Obstacle, float] = {}  # obstacle -> when a state last carried it
         self._use(initial_plan(config), 0.0)
 
     def _use(self, plan: Plan, t: float) -> None:
@@ -251,6 +254,9 @@ class Reference:
         """p_r at t from the fleet's offset points p (M, 2) in id order and the obstacles
         its states carry (in id order)."""
         bary = p.mean(axis=0)
+        self._recent.update(dict.fromkeys(detected, t))
+        if len(self._recent) > len(detected):
+            self._recent = {o: t_o for o, t_o in self._recent.items() if t - t_o <= RECENT}
         cap = self._cap(t)
         self.s = max(self.s, self._project(bary, self.s, min(self.s + 2 * self.lookahead, cap)))
         if self.s > self.best + PROGRESS:
@@ -259,13 +265,16 @@ class Reference:
         stalled = (t - self.since >= self.config.planner.stall_time
                    and np.linalg.norm(bary - goal) > 0.5 * self.lookahead)
         if stalled:
-            self._replan(t, bary, detected)
+            self._replan(t, bary)
             goal = self.point_at(min(self.s + self.lookahead, self._cap(t)))
         return goal
 
-    def _replan(self, t: float, bary: np.ndarray, detected: tuple[Obstacle, ...]) -> None:
+    def _replan(self, t: float, bary: np.ndarray) -> None:
+        """Plan the rest of the route again, with what the states carried within RECENT
+        that the map lacks, in a canonical order (robots that heard them in another order,
+        or missed a state, agree)."""
         known = set(self.plan.obstacles)
-        new = tuple(dict.fromkeys(o for o in detected if o not in known))
+        new = tuple(sorted((o for o in self._recent if o not in known), key=repr))
         if not new:  # nothing new to plan around: said once, checked again later
             if not self.stuck:
                 self.plans.append(Plan(t, "stuck", self.plan.points, self.plan.target_s,

@@ -55,11 +55,12 @@ class _Fleet:
         self.reference = Reference(config) if config.planner.kind == "path" else None
 
     def step(self, poses: np.ndarray, visible: np.ndarray, world: World, t: float,
-             seen: list[tuple]) -> np.ndarray:
+             seen: list[tuple] | None = None) -> np.ndarray:
+        """Every robot's (v, ω); `seen`: the obstacles each sensed (for the planner)."""
         c = self.config.control
         p = offset_point(poses, c.offset)
         goal = c.goal_at(t) if self.reference is None else self.reference.update(
-            t, *fleet_view(list(self.config.ids), poses, seen, c.offset))
+            t, *fleet_view(list(self.config.ids), poses, seen or [()] * len(poses), c.offset))
         closest = world.obstacles.closest_points(p, c.d_obstacle)
         push = obstacle_push(p, closest, visible, self.params)
         i_idx, j_idx = neighbour_edges(p, c.interaction_range)
