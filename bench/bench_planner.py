@@ -4,8 +4,8 @@
 
 For every scenario: the metrics of the run without the planner (``planner.kind = "none"``)
 and with it, then `--starts` random starts around the scenario's (every robot moved by up
-to SPREAD m and turned by up to TURN rad, seeded), with the planner. Prints the README's
-table (markdown) and writes the figures as JSON.
+to SPREAD m and turned by up to TURN rad, seeded), with the planner; then the VARIANTS.
+Prints the README's table (markdown) and writes the figures as JSON.
 """
 
 from __future__ import annotations
@@ -28,6 +28,12 @@ from zformation.sim.batch import run_batch
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCENARIOS = ("planner_fig5", "planner_dead_ahead", "planner_u_trap", "planner_unknown_u",
              "planner_door")
+VARIANTS = {  # name: (scenario, overrides), run with the planner only, no random starts
+    "planner_door, line": ("planner_door", ("formation.shape=line", "planner.inflation=0.6")),
+    "planner_door, line, d′ 0.8 m": ("planner_door", ("formation.shape=line",
+                                                        "planner.inflation=0.6",
+                                                        "control.d_obstacle=0.8")),
+}
 SPREAD = 0.5  # m
 TURN = 0.5  # rad
 MIN_GAP = 1.0  # m between two random starts
@@ -92,6 +98,9 @@ def main() -> int:
         worst = max(s["barycentre_error"] for s in starts)
         print(f"{name}: {args.starts} random starts, worst barycentre error {worst:.3f} m, "
               f"collisions {sum(s['collisions'] for s in starts)}", file=sys.stderr)
+    for name, (scenario, sets) in VARIANTS.items():
+        results[name] = {"with": run(raw_config(scenario), sets), "overrides": list(sets)}
+        lines.append(row(name, "path", results[name]["with"]))
     print("| config | planner | barycentre error | collisions | min clearance | time to goal "
           "(0.3 m) | shape distortion | plans |")
     print("|---|---|---|---|---|---|---|---|")

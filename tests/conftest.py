@@ -1,4 +1,5 @@
-"""Shared fixtures: free loopback ports and child processes that never outlive a test."""
+"""Shared fixtures: free loopback ports, child processes that never outlive a test, and
+cached batch runs of the configs."""
 
 from __future__ import annotations
 
@@ -14,6 +15,11 @@ import time
 from pathlib import Path
 
 import pytest
+
+from zformation.analysis.metrics import compute_metrics
+from zformation.config import load_config
+from zformation.runlog import read_run_log
+from zformation.sim.batch import run_batch
 
 # Ports below the kernel's ephemeral range (32768-60999 by default), so that an outgoing
 # connection of another test cannot take the port between our check and the bind.
@@ -182,3 +188,23 @@ def processes():
         yield procs
     finally:
         procs.cleanup()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """run(name, *overrides) -> (config, log, metrics) of configs/<name>.toml, each batch
+    run done once per test module."""
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    cache: dict[tuple[str, ...], tuple] = {}
+
+    def _run(name: str, *overrides: str):
+        key = (name, *overrides)
+        if key not in cache:
+            config = load_config(configs / f"{name}.toml", list(overrides))
+            path = tmp_path_factory.mktemp(name) / "run.mcap"
+            run_batch(config, path)
+            log = read_run_log(path)
+            cache[key] = (config, log, compute_metrics(log))
+        return cache[key]
+
+    return _run

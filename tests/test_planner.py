@@ -34,24 +34,6 @@ bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """run(name, *overrides) -> (config, log, metrics), each batch run done once."""
-    cache: dict[tuple[str, ...], tuple] = {}
-
-    def _run(name: str, *overrides: str):
-        key = (name, *overrides)
-        if key not in cache:
-            config = load_config(CONFIGS / f"{name}.toml", list(overrides))
-            path = tmp_path_factory.mktemp(name) / "run.mcap"
-            run_batch(config, path)
-            log = read_run_log(path)
-            cache[key] = (config, log, compute_metrics(log))
-        return cache[key]
-
-    return _run
-
-
 def plans_of(log) -> list[PlanMessage]:
     return [PlanMessage.decode(data) for _, items in log.topic("/world/plan") for _, data in items]
 
@@ -282,12 +264,12 @@ def test_lockstep_processes_plan_and_replan_as_the_batch_does(processes, free_po
                                 "--clock", "lockstep", *sets), "launch", cwd=tmp_path)
     assert launch.wait(280) == 0, launch.text()
     assert "plan at t = 0.00 s (start)" in launch.text()
-    run = read_run_log(out)
+    lockstep = read_run_log(out)
     config = load_config(CONFIGS / f"{name}.toml", sets[1::2])
     batch_out = tmp_path / "batch.mcap"
     run_batch(config, batch_out)
     batch = read_run_log(batch_out)
     assert [p.cause for p in plans_of(batch)] == ["start", "replan"]
-    assert_same_trajectory(run, batch)
-    assert [p.cause for p in plans_of(run)] == ["start"]  # replans stay with the robots
-    assert compute_metrics(run).collisions == 0
+    assert_same_trajectory(lockstep, batch)
+    assert [p.cause for p in plans_of(lockstep)] == ["start"]  # replans stay with the robots
+    assert compute_metrics(lockstep).collisions == 0

@@ -17,34 +17,12 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from zformation.analysis.metrics import compute_metrics
-from zformation.config import load_config
 from zformation.control.formation import desired_distances
 from zformation.control.unicycle import offset_point
-from zformation.runlog import read_run_log
-from zformation.sim.batch import run_batch
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml")
                    if not p.stem.startswith("planner_"))  # those: tests/test_planner.py
-
-
-@pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    """run(name, *overrides) -> (config, log, metrics), each batch run done once."""
-    cache: dict[tuple[str, ...], tuple] = {}
-
-    def _run(name: str, *overrides: str):
-        key = (name, *overrides)
-        if key not in cache:
-            config = load_config(CONFIGS / f"{name}.toml", list(overrides))
-            path = tmp_path_factory.mktemp(name) / "run.mcap"
-            run_batch(config, path)
-            log = read_run_log(path)
-            cache[key] = (config, log, compute_metrics(log))
-        return cache[key]
-
-    return _run
 
 
 def final_offset_points(config, log) -> np.ndarray:

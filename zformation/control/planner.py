@@ -59,7 +59,7 @@ class Plan:
     """A path for p̄: vertices (P, 2), the arc length at each target, and what became of it."""
 
     t: float
-    cause: str  # "start" or "replan"
+    cause: str  # "start", "replan" or "stuck" (a report: no new obstacle to plan round)
     points: np.ndarray
     target_s: tuple[float, ...]  # arc length at which each target is reached
     reachable: bool
