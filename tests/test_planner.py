@@ -4,6 +4,7 @@ its agreement across robots, and kind = "none" leaving the paper's runs as they 
 from __future__ import annotations
 
 import importlib.util
+import json
 import tomllib
 from pathlib import Path
 
@@ -272,4 +273,5 @@ def test_lockstep_processes_plan_and_replan_as_the_batch_does(processes, free_po
     assert [p.cause for p in plans_of(batch)] == ["start", "replan"]
     assert_same_trajectory(lockstep, batch)
     assert [p.cause for p in plans_of(lockstep)] == ["start"]  # replans stay with the robots
+    assert json.loads(lockstep.raw.metadata["zformation.recorder"]["rejected"]) == {}
     assert compute_metrics(lockstep).collisions == 0
