@@ -49,7 +49,7 @@ from zformation.net.endpoints import check_endpoint
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation", "viewer")
+            "runtime", "links", "formation", "viewer", "planner")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -172,6 +172,17 @@ class ViewerConfig:
 
 
 @dataclass(frozen=True)
+class PlannerConfig:
+    """A planned reference p_r (beyond the paper; zformation.control.planner)."""
+
+    kind: str = "none"  # "none": p_r is goal/waypoints, as in the paper; "path": planned
+    inflation: float | None = None  # m; None: formation radius + robot radius + margin
+    margin: float = 0.5
+    lookahead: float | None = None  # m; None: x_max / c1_gamma + formation radius
+    stall_time: float = 5.0  # s without progress along the path before a replan
+
+
+@dataclass(frozen=True)
 class Config:
     scenario: ScenarioConfig
     control: ControlConfig
@@ -183,6 +194,13 @@ class Config:
     links: LinksConfig = field(default_factory=LinksConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    unknown_obstacles: tuple[int, ...] = ()  # indices of the obstacles with known = false
+
+    @property
+    def known_obstacles(self) -> tuple[Obstacle, ...]:
+        """The planner's map: obstacles not marked known = false."""
+        return tuple(o for k, o in enumerate(self.obstacles) if k not in self.unknown_obstacles)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -214,7 +232,8 @@ class Config:
             "control": _drop_none(asdict(self.control)),
             "world": asdict(self.world),
             "robots": [{"id": r.id, "pose": list(r.pose)} for r in self.robots],
-            "obstacles": [o.to_dict() for o in self.obstacles],
+            "obstacles": [o.to_dict() | ({"known": False} if k in self.unknown_obstacles else {})
+                          for k, o in enumerate(self.obstacles)],
             "network": _drop_none(asdict(self.network)),
             "runtime": _drop_none(asdict(self.runtime)),
             "links": _links_to_dict(self.links),
@@ -222,6 +241,8 @@ class Config:
         }
         if self.formation.is_template:
             out["formation"] = _drop_none(asdict(self.formation))
+        if self.planner.kind != "none":
+            out["planner"] = _drop_none(asdict(self.planner))
         return json.loads(json.dumps(out))
 
     def to_json(self) -> str:
@@ -464,6 +485,14 @@ _VIEWER: dict[str, Parser] = {
     "max_pairs": integer(0),
 }
 
+_PLANNER: dict[str, Parser] = {
+    "kind": string(("none", "path")),
+    "inflation": NON_NEGATIVE,
+    "margin": NON_NEGATIVE,
+    "lookahead": POSITIVE,
+    "stall_time": POSITIVE,
+}
+
 _FORMATION: dict[str, Parser] = {
     "shape": string(SHAPES),
     "spacing": POSITIVE,
@@ -482,6 +511,7 @@ TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
     "runtime": (RuntimeConfig, _RUNTIME),
     "formation": (FormationConfig, _FORMATION),
     "viewer": (ViewerConfig, _VIEWER),
+    "planner": (PlannerConfig, _PLANNER),
 }
 
 
@@ -549,24 +579,31 @@ def _random_layout(rng: np.random.Generator, count: int, side: float, min_gap: f
     return points
 
 
-def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
+def _obstacles(raw: Any) -> tuple[tuple[Obstacle, ...], tuple[int, ...]]:
+    """The obstacles, and the indices of those with known = false (not on the planner's map)."""
     if not isinstance(raw, list):
         raise ConfigError("obstacles", "must be an array of tables ([[obstacles]])")
     out: list[Obstacle] = []
+    unknown: list[int] = []
     for k, item in enumerate(raw):
         name = f"obstacles[{k}]"
         if not isinstance(item, dict):
             raise ConfigError(name, f"must be a table, got {type(item).__name__}")
         if "type" not in item:
             raise ConfigError(f"{name}.type", "is required (circle, segment or polygon)")
+        known = item.get("known", True)
+        if not isinstance(known, bool):
+            raise ConfigError(f"{name}.known", f"must be true or false, got {_show(known)}")
+        if not known:
+            unknown.append(k)
         kind = string(tuple(_OBSTACLES))(item["type"], f"{name}.type")
         cls, parsers = _OBSTACLES[kind]
-        keys = {k: v for k, v in item.items() if k != "type"}
-        obstacle: Obstacle = parse_section(cls, keys, name, parsers)
+        fields = {key: v for key, v in item.items() if key not in ("type", "known")}
+        obstacle: Obstacle = parse_section(cls, fields, name, parsers)
         if isinstance(obstacle, Segment) and obstacle.start == obstacle.end:
             raise ConfigError(f"{name}.end", "must differ from start")
         out.append(obstacle)
-    return tuple(out)
+    return tuple(out), tuple(unknown)
 
 
 def _viewer(raw: Any, control_rate: float) -> ViewerConfig:
@@ -606,9 +643,11 @@ def parse_config(raw: dict) -> Config:
     if not robots:
         raise ConfigError("robots", "the fleet is empty: list [[robots]] or set [fleet] count")
     formation = _formation(raw["formation"]) if "formation" in raw else FormationConfig()
+    obstacles, unknown_obstacles = _obstacles(raw.get("obstacles", []))
     config = Config(
         scenario=scenario, control=control, world=world, robots=robots,
-        obstacles=_obstacles(raw.get("obstacles", [])),
+        obstacles=obstacles, unknown_obstacles=unknown_obstacles,
+        planner=parse_section(PlannerConfig, raw.get("planner", {}), "planner", _PLANNER),
         network=parse_section(NetworkConfig, raw.get("network", {}), "network", _NETWORK),
         runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
