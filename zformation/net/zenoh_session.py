@@ -147,11 +147,13 @@ class Bus:
         self.sent = 0  # messages published through this bus
 
 
-    def publisher(self, key: str, express: bool = True) -> zenoh.Publisher:
+    def publisher(self, key: str, express: bool = False) -> zenoh.Publisher:
         """The publisher of `key`, declared on first use. Nodes declare theirs at start:
         a declaration goes to every peer, and a fleet declaring at once on its first tick
-        stalls that tick. express: sent at once, never batched (small urgent messages);
-        else Zenoh may batch it with others on the same link (states of a phase group)."""
+        stalls that tick. Not express by default: Zenoh batches what is put on one link
+        while its last write is under way (a lockstep world's senses leave in 0.1 ms
+        instead of 1.9 ms, a phase group's states travel together), and sends at once
+        otherwise; express: never batched."""
         pub = self._publishers.get(key)
         if pub is None:
             # block, never drop: the run log must lose nothing

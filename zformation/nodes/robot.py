@@ -22,7 +22,6 @@ from zformation.nodes.robot_core import Out, RobotCore
 
 RING_PER_ROBOT = 4  # real time over perfect links: states kept per fleet member and cell
 TIMER_PERIOD = 0.02  # s between two timer calls of the core when nothing comes
-STATE_EXPRESS = False  # states may be batched: a phase group's travel together
 
 
 class CellFeed:
@@ -105,7 +104,7 @@ class RobotNode:
         for leaf in ("cmd", "links"):
             self.bus.publisher(self.keys[leaf])
         for cell in self.core.cells:
-            self.bus.publisher(keys.state_key(f, self.id, cell), express=STATE_EXPRESS)
+            self.bus.publisher(keys.state_key(f, self.id, cell))
         if not self.expect_recorder:
             self.join()
 
@@ -174,7 +173,6 @@ class RobotNode:
         for out in outs or ():
             if out.leaf == "state" and out.cell is not None:
                 key = keys.state_key(self.fleet, self.id, out.cell)
-                self.bus.publisher(key, express=STATE_EXPRESS)
             else:
                 key = self.keys[out.leaf]
             self.bus.put(key, out.payload)
