@@ -107,6 +107,15 @@ join_timeout = 180.0
 """
 
 
+def _cpu(pid: int) -> float:
+    """CPU seconds (user + system, all threads) of a process so far; 0 once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _sample(pids: dict[int, str], usage: dict[int, dict], stop: threading.Event) -> None:
     """CPU seconds and peak RSS of each child, read from /proc until they exit."""
     tick = os.sysconf("SC_CLK_TCK")
@@ -132,17 +141,21 @@ def launch(n: int, clock: str, duration: float, python: str = sys.executable,
         proc = subprocess.Popen([python, "-m", "zformation", "launch", str(config),
                                  "--out", str(out), "--clock", clock,
                                  *(arg for a in sets for arg in ("--set", a))],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                cwd=tmp)  # not the checkout: `-m zformation` would import it
         pids: dict[int, str] = {}
         usage: dict[int, dict] = {}
         stop = threading.Event()
         sampler = threading.Thread(target=_sample, args=(pids, usage, stop), daemon=True)
         sampler.start()
         started = time.monotonic()
-        sent = 0
+        sent, last, at_start = 0, [], {}
         for line in proc.stderr:  # lines of several processes may run together
+            last = [*last[-4:], line.rstrip()]
             for m in re.finditer(r"started (\w+)[ \d]*: pid (\d+)", line):
                 pids[int(m.group(2))] = m.group(1)
+            if not at_start and re.search(r"\[world \d+\] \w+ run of", line):
+                at_start = {pid: _cpu(pid) for pid in pids}  # start-up (imports) left out
             for m in re.finditer(r"\[(?:world|robot \d+) \d+\][^\[]*? sent (\d+) messages",
                                  line):
                 sent += int(m.group(1))
@@ -152,6 +165,9 @@ def launch(n: int, clock: str, duration: float, python: str = sys.executable,
         sampler.join()
         from zformation.runlog import read_raw
 
+        if not out.exists():  # e.g. a port taken between free_port() and the bind: say why
+            raise RuntimeError(f"launch of {n} robots wrote no log (status {proc.returncode}): "
+                               + " | ".join(last))
         raw = read_raw(out)
         truth = raw.messages["zf/bench/world/truth"]
         end = [msgpack.unpackb(d) for _, d in raw.messages["zf/bench/world/events"]]
@@ -166,11 +182,12 @@ def launch(n: int, clock: str, duration: float, python: str = sys.executable,
                        "peak_rss_mib_mean": sum(u["peak_rss_mib"] for u in us) / len(us)}
                 for role, us in by_role.items()}
     ticks = len(truth) - 1
-    robots = by_role.get("robot", [])
+    run_cpu = [u["cpu_s"] - at_start.get(pid, 0.0) for pid, u in usage.items()
+               if u["role"] == "robot"]
     row = {"robots": n, "clock": clock, "spacing": spacing, "ticks": ticks, "wall_s": wall,
            "ticks_per_second": ticks / span, "processes": per_role,
-           "robot_cpu_ms_per_tick": (1e3 * sum(u["cpu_s"] for u in robots) / len(robots)
-                                     / max(1, ticks)) if robots else None}
+           "robot_cpu_ms_per_tick": (1e3 * sum(run_cpu) / len(run_cpu) / max(1, ticks))
+           if run_cpu else None}
     row["end_event_recorded"] = bool(end)
     row["sent_by_world_and_robots"] = sent
     row["recorder"] = raw.metadata.get("zformation.recorder")
@@ -230,8 +247,13 @@ def main() -> None:
     for clock, n, spacing in plan:
         for code, python, seconds in codes:  # old and new one after the other, per size
             sets = tuple(args.sets) if code == "current" else ()
-            row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python, spacing,
-                         sets)
+            try:
+                row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python,
+                             spacing, sets)
+            except RuntimeError as exc:  # once more, on another port
+                print(f"{code}: {exc}; again", flush=True)
+                row = launch(n, clock, 30.0 if clock == "lockstep" else seconds, python,
+                             spacing, sets)
             row["code"], row["sets"] = code, list(sets)
             rows.append(row)
             print(describe(code, row, pp), flush=True)
