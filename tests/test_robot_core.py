@@ -160,6 +160,10 @@ def test_lockstep_resends_its_state_while_it_waits():
     clock.now += RESEND_AFTER + 1e-3
     assert leaves(core.on_timer()) == ["state"]
     assert core.on_timer() == []
+    clock.now += RESEND_AFTER + 1e-3  # the wait has doubled: a slow tick is not a loss
+    assert core.on_timer() == []
+    clock.now += RESEND_AFTER
+    assert leaves(core.on_timer()) == ["state"]
 
 
 def test_state_cell_follows_the_offset_point_and_subscription_its_window():

@@ -160,6 +160,8 @@ def plot_runtime(rows: list[dict], out: str | Path, title: str) -> Path:
             if points:
                 ax.plot(*zip(*points, strict=True), style, label=code, lw=1.5)
         ax.set_xscale("log", base=2)
+        if "p99" in label:
+            ax.set_yscale("log")
         ax.set_xlabel("robot processes (real time, 20 Hz)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3, which="both")

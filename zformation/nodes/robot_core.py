@@ -28,7 +28,8 @@ from zformation.net.messages import Command, Event, Impair, LinkReport, MessageE
 from zformation.net.receiver import Receiver, report_due
 from zformation.nodes.common import Rejections
 
-RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state
+RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state ...
+RESEND_MAX = 2.0  # ... and the wait doubles up to this: a slow tick is not a lost message
 FUTURE_TICKS = 2  # states (lockstep) and senses (real time) at most this many ticks ahead
 
 
@@ -256,6 +257,7 @@ class Lockstep:
         self.arrived: dict[int, set[int]] = {}  # tick -> ids whose state came
         self.early: list[tuple[State, bytes, cells.Cell]] = []  # before our sense of its tick
         self.resend_at = math.inf
+        self.resend_wait = RESEND_AFTER
 
     def take_sense(self, sense: Sense) -> list[Out] | None:
         """None: a new tick to work on; else what to send instead (maybe nothing)."""
@@ -281,6 +283,7 @@ class Lockstep:
     def new_tick(self, sense: Sense) -> None:
         core = self.core
         self.members = frozenset(sense.members) - {core.id}
+        self.resend_wait = RESEND_AFTER
         self.resend_at = core.clock.monotonic() + RESEND_AFTER
         for tick in [k for k in self.arrived if k < sense.tick]:
             del self.arrived[tick]
@@ -328,12 +331,14 @@ class Lockstep:
         return core.receiver.views(sense.t, self.members)
 
     def timer(self) -> list[Out]:
-        """Re-send our state while the tick's command still waits on others."""
+        """Re-send our state while the tick's command still waits on others, waiting twice
+        as long each time (a fleet too slow for its ticks must not flood itself)."""
         core = self.core
         if (core.sense is None or core.cmd_sent_for == core.sense.tick
                 or core.own_state is None or core.clock.monotonic() < self.resend_at):
             return []
-        self.resend_at = core.clock.monotonic() + RESEND_AFTER
+        self.resend_wait = min(2.0 * self.resend_wait, RESEND_MAX)
+        self.resend_at = core.clock.monotonic() + self.resend_wait
         return [Out("state", core.own_state, core.cell)]
 
 

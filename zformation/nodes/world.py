@@ -38,7 +38,8 @@ from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import Reading, World
 
-RESEND_AFTER = 0.25  # s without a command in lockstep before the sense is sent again
+RESEND_AFTER = 0.25  # s without a command in lockstep before the senses go again ...
+RESEND_MAX = 4.0  # ... and the wait doubles up to this within a tick
 END_GRACE = 0.3  # s between the "end" event and closing the session
 SHARING_WINDOW = 0.5  # s of listening to the states before leaving a silent member out
 
@@ -316,7 +317,8 @@ class WorldNode:
             for rid, payload in senses.items():
                 self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
             self.publish_truth()  # after the senses: only the log and the launcher wait on it
-            resend = Deadline(RESEND_AFTER)
+            wait = RESEND_AFTER
+            resend = Deadline(wait)
             give_up = Deadline(self.config.runtime.lockstep_timeout)
             while not self.stop.is_set():
                 waiting = self.waiting_for(members)
@@ -329,7 +331,8 @@ class WorldNode:
                     continue
                 if resend.passed():
                     self.resend_senses(members)
-                    resend = Deadline(RESEND_AFTER)
+                    wait = min(2.0 * wait, RESEND_MAX)
+                    resend = Deadline(wait)
                 self.drain(resend, lambda: not self.waiting_for(members))  # noqa: B023
             if self.stop.is_set():
                 return False
