@@ -258,6 +258,7 @@ class Lockstep:
         self.early: list[tuple[State, bytes, cells.Cell]] = []  # before our sense of its tick
         self.resend_at = math.inf
         self.resend_wait = RESEND_AFTER
+        self.tick_started = math.nan  # monotonic time of the current tick's sense
 
     def take_sense(self, sense: Sense) -> list[Out] | None:
         """None: a new tick to work on; else what to send instead (maybe nothing)."""
@@ -283,8 +284,12 @@ class Lockstep:
     def new_tick(self, sense: Sense) -> None:
         core = self.core
         self.members = frozenset(sense.members) - {core.id}
-        self.resend_wait = RESEND_AFTER
-        self.resend_at = core.clock.monotonic() + RESEND_AFTER
+        now = core.clock.monotonic()
+        last_tick = now - self.tick_started  # nan on the first: max() keeps RESEND_AFTER
+        self.tick_started = now
+        # a fleet whose ticks take long waits as long before taking a state for lost
+        self.resend_wait = min(max(RESEND_AFTER, 2.0 * last_tick), RESEND_MAX)
+        self.resend_at = now + self.resend_wait
         for tick in [k for k in self.arrived if k < sense.tick]:
             del self.arrived[tick]
         due = [e for e in self.early if e[0].tick == sense.tick]

@@ -233,12 +233,12 @@ class WorldNode:
         """Lockstep: members whose token is up but who never sent a command, and share no
         state, for runtime.lockstep_timeout are left out of the run (until their token goes
         and comes back), so that a token without a robot behind it cannot stall the fleet.
-        Robots waiting for a neighbour re-send their state every 0.1 s: the world listens
-        to the states for a moment to tell them from the silent ones. A robot that has
+        The world sends their senses again and listens to the states for a moment: a
+        robot waiting for a neighbour re-sends its state, a silent token does not. A robot that has
         commanded before and is slow now (or paused) is waited for: lockstep is exact."""
         limit = self.config.runtime.lockstep_timeout
         never = [rid for rid in waiting if rid not in self.commanded]
-        sharing = self.robots_sharing(SHARING_WINDOW) if never else set()
+        sharing = self.robots_sharing(SHARING_WINDOW, waiting) if never else set()
         for rid in never:
             if rid in sharing:
                 continue
@@ -249,9 +249,11 @@ class WorldNode:
                          f"left out of the run")
             self.publish_event("unresponsive", rid, tick=self.tick, waited=limit)
 
-    def robots_sharing(self, seconds: float) -> set[int]:
-        """Ids of the robots whose states come within `seconds` (any cell)."""
+    def robots_sharing(self, seconds: float, members: list[int]) -> set[int]:
+        """Ids of the robots whose states come within `seconds` (any cell) once their
+        senses went again (a robot that has its sense re-sends its state at once)."""
         ring = self.bus.subscribe_ring(keys.all_states(self.fleet), 4 * len(self.config.ids))
+        self.resend_senses(tuple(members))
         self.drain(Deadline(seconds))
         ids = {parsed[0] for key, _ in ring.drain()
                if (parsed := keys.parse_robot_key(key)) is not None}
@@ -307,6 +309,7 @@ class WorldNode:
                 "skipped_ticks": self.skipped}
 
     def run_lockstep(self) -> bool:
+        last_tick = 0.0  # s the last tick took, from its senses to its last command
         for tick in range(self.config.ticks):
             self.tick = tick
             if not self.alive and not self.wait_for_any_robot():
@@ -317,7 +320,8 @@ class WorldNode:
             for rid, payload in senses.items():
                 self.bus.put(keys.robot_key(self.fleet, rid, "sense"), payload)
             self.publish_truth()  # after the senses: only the log and the launcher wait on it
-            wait = RESEND_AFTER
+            started = time.monotonic()
+            wait = min(max(RESEND_AFTER, 2.0 * last_tick), RESEND_MAX)  # slow ticks, slow resends
             resend = Deadline(wait)
             give_up = Deadline(self.config.runtime.lockstep_timeout)
             while not self.stop.is_set():
@@ -336,6 +340,7 @@ class WorldNode:
                 self.drain(resend, lambda: not self.waiting_for(members))  # noqa: B023
             if self.stop.is_set():
                 return False
+            last_tick = time.monotonic() - started
             self.world.inputs[:] = 0.0
             for rid, cmd in self.commands.items():
                 self.world.inputs[self.world.index(rid)] = cmd.cmd
