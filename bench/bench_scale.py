@@ -39,9 +39,12 @@ def run(n: int, seconds: float) -> dict:
         config_path.write_text(scenario(n, seconds, free_port(), 4.0))
         config = load_config(config_path)
         started = time.monotonic()
-        subprocess.run([sys.executable, "-m", "zformation", "launch", str(config_path),
-                        "--out", f"{tmp}/launch.mcap", "--clock", "lockstep"], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        done = subprocess.run([sys.executable, "-m", "zformation", "launch", str(config_path),
+                               "--out", f"{tmp}/launch.mcap", "--clock", "lockstep"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if done.returncode != 0:
+            tail = " | ".join(done.stderr.strip().splitlines()[-4:])
+            raise RuntimeError(f"launch of {n} robots: status {done.returncode}: {tail}")
         wall = time.monotonic() - started
         subprocess.run([sys.executable, "-m", "zformation", "sim", str(config_path),
                         "--out", f"{tmp}/batch.mcap"], check=True, capture_output=True)
@@ -89,9 +92,17 @@ def main() -> None:
     parser.add_argument("--out", default="bench/results/scale.json")
     args = parser.parse_args()
     rows = []
+    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
     for n in (int(s) for s in args.sizes.split(",")):
-        row = run(n, args.seconds)
+        try:
+            row = run(n, args.seconds)
+        except RuntimeError as exc:  # kept in the results, and the next size still runs
+            print(exc, flush=True)
+            rows.append({"robots": n, "error": str(exc)})
+            continue
         rows.append(row)
+        Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
         print(f"lockstep {n:4d} robots: states delivered per robot per tick mean "
               f"{row['delivered_per_tick_mean']:.1f}, max {row['delivered_per_tick_max']:.1f} "
               f"(robots in the 3x3 window: mean {row['window_robots_mean']:.1f}, max "
@@ -100,8 +111,6 @@ def main() -> None:
               f"all-to-all would be {n - 1}); "
               f"{row['ticks_per_second']:.1f} ticks/s; launch vs batch max "
               f"{row['max_deviation_from_batch_m']:.2e} m", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 
 
