@@ -337,8 +337,11 @@ def assert_complete_run(log: RunLog, text: str) -> None:
     np.testing.assert_array_equal(log.ticks, np.arange(TICKS))
     assert not np.isnan(log.poses).any(), "a tick lacks the truth of some robot"
     for rid in IDS:
-        for leaf in ("sense", "state", "cmd", "links"):
+        for leaf in ("sense", "cmd", "links"):
             assert log.raw.messages.get(f"zf/{FLEET}/robot/{rid}/{leaf}"), (rid, leaf)
+        # states are published in the cell of the robot's offset point (README: Wire protocol)
+        assert any(messages for topic, messages in log.raw.messages.items()
+                   if topic.startswith(f"zf/{FLEET}/robot/{rid}/state/")), (rid, "state")
     ends = [e for e in events_of(log) if e.kind == "end"]
     assert len(ends) == 1 and ends[0].detail["completed"] is True, ends
     assert ends[0].detail["ticks"] == TICKS - 1
