@@ -17,6 +17,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from zformation.net.messages import Command, Event, Impair, LinkReport, MessageE
 from zformation.net.receiver import Receiver, report_due
 from zformation.nodes.common import Rejections
 
+M = TypeVar("M")
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state ...
 RESEND_MAX = 2.0  # ... and the wait doubles up to this: a slow tick is not a lost message
 FUTURE_TICKS = 2  # states (lockstep) and senses (real time) at most this many ticks ahead
@@ -102,11 +104,17 @@ class RobotCore:
         return cells.pose_cell(pose, self.config.control.offset, self.side)
 
     # -- inputs -----------------------------------------------------------------------------
-    def on_sense(self, payload: bytes) -> list[Out]:
+    def _decode(self, decode: Callable[[bytes], M], payload: bytes) -> M | None:
+        """The message, or None once a malformed one is counted (by its reason) and dropped."""
         try:
-            sense = Sense.decode(payload)
+            return decode(payload)
         except MessageError as exc:
             self.rejected.add(exc.reason)
+            return None
+
+    def on_sense(self, payload: bytes) -> list[Out]:
+        sense = self._decode(Sense.decode, payload)
+        if sense is None:
             return []
         if sense.id != self.id:
             self.rejected.add("id_mismatch")
@@ -138,10 +146,8 @@ class RobotCore:
         self.delivered += 1
         if self.realtime and self.cell is not None and not cells.hears(self.cell, cell):
             return []  # a cell we listen to ahead of need: not decoded
-        try:
-            state = State.decode(payload)
-        except MessageError as exc:
-            self.rejected.add(exc.reason)
+        state = self._decode(State.decode, payload)
+        if state is None:
             return []
         if sender is not None and sender != state.id:
             self.rejected.add("id_mismatch")
@@ -166,12 +172,8 @@ class RobotCore:
             self.on_state(payload, cell, sender)
 
     def on_event(self, payload: bytes) -> list[Out]:
-        try:
-            event = Event.decode(payload)
-        except MessageError as exc:
-            self.rejected.add(exc.reason)
-            return []
-        if event.kind != "end":
+        event = self._decode(Event.decode, payload)
+        if event is None or event.kind != "end":
             return []
         self.log(f"world ended the run at t = {event.t:.2f} s")
         self.done = True
@@ -182,10 +184,8 @@ class RobotCore:
         return []
 
     def on_impair(self, payload: bytes) -> list[Out]:
-        try:
-            impair = Impair.decode(payload)
-        except MessageError as exc:
-            self.rejected.add(exc.reason)
+        impair = self._decode(Impair.decode, payload)
+        if impair is None:
             return []
         sources = (None if impair.links is None
                    else [src for src, dst in impair.links if dst == self.id])

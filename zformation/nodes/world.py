@@ -203,15 +203,15 @@ class WorldNode:
         states it must wait for: those publishing in a cell of its window (the world
         knows every sensed pose, and so every robot's cell)."""
         readings = self.world.sense()
+        self.readings = {rid: readings[self.world.index(rid)] for rid in members}
         offset = self.config.control.offset
-        cell = {rid: pose_cell(readings[self.world.index(rid)].pose.tolist(), offset, self.side)
+        cell = {rid: pose_cell(self.readings[rid].pose.tolist(), offset, self.side)
                 for rid in members}
         in_cell: dict = {}
         for rid in members:
             in_cell.setdefault(cell[rid], []).append(rid)
         self.heard = {rid: tuple(sorted(j for c in window(cell[rid]) for j in in_cell.get(c, ())))
                       for rid in members}
-        self.readings = {rid: readings[self.world.index(rid)] for rid in members}
         return {rid: self.sense_payload(rid, self.readings[rid], self.heard[rid])
                 for rid in members}
 
