@@ -155,15 +155,21 @@ def test_lockstep_repeated_sense_resends_state_and_command_with_new_members():
 def test_lockstep_resends_its_state_while_it_waits():
     clock = FakeClock()
     core = core_of(0, clock)
+    assert core.next_timer() == math.inf  # nothing to wait for before a sense
     core.on_sense(sense(0, 0))
+    assert core.next_timer() == pytest.approx(clock.now + RESEND_AFTER)
     assert core.on_timer() == []
     clock.now += RESEND_AFTER + 1e-3
     assert leaves(core.on_timer()) == ["state"]
+    assert core.next_timer() == pytest.approx(clock.now + 2 * RESEND_AFTER)
     assert core.on_timer() == []
     clock.now += RESEND_AFTER + 1e-3  # the wait has doubled: a slow tick is not a loss
     assert core.on_timer() == []
     clock.now += RESEND_AFTER
     assert leaves(core.on_timer()) == ["state"]
+    for rid in (1, 2, 3):
+        core.on_state(*state(rid, 0))
+    assert core.cmd_sent_for == 0 and core.next_timer() == math.inf  # done waiting
 
 
 def test_state_cell_follows_the_offset_point_and_subscription_its_window():
@@ -214,8 +220,10 @@ def test_realtime_says_when_the_world_goes_silent_and_comes_back():
     core = RobotCore(CONFIG, 0, clock, log=lines.append)
     core.on_world(True)
     core.on_sense(sense(0, 0, "realtime"))
+    assert core.next_timer() == pytest.approx(clock.now + CONFIG.runtime.world_timeout)
     clock.now += CONFIG.runtime.world_timeout + 0.1
     core.on_timer()
+    assert core.next_timer() == math.inf  # silent: the next sense wakes the node
     clock.now += 0.05
     core.on_sense(sense(0, 23, "realtime"))
     core.on_timer()

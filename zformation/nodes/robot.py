@@ -21,7 +21,7 @@ from zformation.nodes.common import Inbox, Item, say, sync_with_recorder
 from zformation.nodes.robot_core import Out, RobotCore
 
 RING_PER_ROBOT = 4  # real time over perfect links: states kept per fleet member and cell
-TIMER_PERIOD = 0.02  # s between two timer calls of the core when nothing comes
+MAX_WAIT = 0.25  # s: the longest the node sleeps (it checks its stop event then)
 
 
 class CellFeed:
@@ -120,7 +120,8 @@ class RobotNode:
         say(self.role, "up, waiting for the world")
         core = self.core
         while not self.stop.is_set() and not core.done:
-            item = self.inbox.get(TIMER_PERIOD)
+            wait = min(core.next_timer() - core.clock.monotonic(), MAX_WAIT)
+            item = self.inbox.get(wait)
             batch: list[Item] = []
             while item is not None:  # all that has come, then the timers
                 batch.append(item)
@@ -128,7 +129,8 @@ class RobotNode:
             for item in self._newest_sense_only(batch):
                 if item.handler is not None:
                     self.publish(item.handler(item))
-            self.publish(core.on_timer())
+            if batch or core.clock.monotonic() >= core.next_timer():
+                self.publish(core.on_timer())
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, self.role)
         say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {core.stale_senses} "

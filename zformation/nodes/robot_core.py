@@ -222,6 +222,11 @@ class RobotCore:
     def on_timer(self) -> list[Out]:
         return [] if self.policy is None else self.policy.timer()
 
+    def next_timer(self) -> float:
+        """The monotonic time at which ``on_timer`` has something to do (inf: none), so
+        that the shell sleeps until a message comes or then, not on a fixed period."""
+        return math.inf if self.policy is None else self.policy.next_timer()
+
     # -- output -----------------------------------------------------------------------------
     def try_command(self) -> list[Out]:
         sense, policy = self.sense, self.policy
@@ -335,6 +340,11 @@ class Lockstep:
         core.receiver.deliver(sense.t)
         return core.receiver.views(sense.t, self.members)
 
+    def next_timer(self) -> float:
+        core = self.core
+        waiting = core.sense is not None and core.cmd_sent_for != core.sense.tick
+        return self.resend_at if waiting and core.own_state is not None else math.inf
+
     def timer(self) -> list[Out]:
         """Re-send our state while the tick's command still waits on others, waiting twice
         as long each time (a fleet too slow for its ticks must not flood itself)."""
@@ -399,6 +409,12 @@ class RealTime:
         wall = core.clock.wall()
         ages = {rid: max(0.0, wall - s.stamp) for rid, s in core.receiver.latest.items()}
         return core.receiver.views(sense.t, None, ages)
+
+    def next_timer(self) -> float:
+        core = self.core
+        if core.sense is None or not core.world_alive or self.world_silent:
+            return math.inf  # a sense wakes the shell, and its timer call says so
+        return self.sensed_at + core.config.runtime.world_timeout
 
     def timer(self) -> list[Out]:
         """Say so when a world still up sends no sense for runtime.world_timeout (hung, or
