@@ -12,6 +12,7 @@ Positions are (N, 2); edges are two index arrays (E,) with i sorted ascending.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -46,17 +47,17 @@ class LawParams:
     sat_min: float
     sat_max: float
 
-    @property
+    @cached_property
     def r_alpha(self) -> float:
         """r_α = ‖c‖_σ."""
         return float(sigma_norm_of_distance(self.interaction_range, self.epsilon))
 
-    @property
+    @cached_property
     def d_alpha(self) -> float:
         """d_α = ‖d‖_σ."""
         return float(sigma_norm_of_distance(self.d, self.epsilon))
 
-    @property
+    @cached_property
     def d_beta(self) -> float:
         """d_β = ‖d′‖_σ."""
         return float(sigma_norm_of_distance(self.d_obstacle, self.epsilon))
@@ -88,8 +89,9 @@ def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray
 
 def _sum_per_robot(i_idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """Σ over the edges leaving each robot: values (E, 2) -> (N, 2)."""
-    return np.stack([np.bincount(i_idx, weights=values[:, 0], minlength=n),
-                     np.bincount(i_idx, weights=values[:, 1], minlength=n)], axis=-1)
+    out = np.zeros((n, 2))
+    np.add.at(out, i_idx, values)
+    return out
 
 
 def alpha_sum(p: np.ndarray, i_idx: np.ndarray, j_idx: np.ndarray, params: LawParams,
@@ -155,13 +157,13 @@ def robot_velocity(own_p: np.ndarray, own_integral: np.ndarray, own_push: np.nda
     (the interaction range selects N_i^α here); neighbour_d_alpha (M,) per template pair.
     The same ``control_update`` as the batch simulation, on a one-robot graph.
     """
-    p = np.vstack([own_p[None, :], neighbour_p.reshape(-1, 2)])
-    gap2 = np.sum((p[1:] - p[0]) ** 2, axis=1)
-    j_idx = np.flatnonzero(gap2 < params.interaction_range**2) + 1
-    i_idx = np.zeros_like(j_idx)
-    push = np.vstack([own_push[None, :], neighbour_push.reshape(-1, 2)])
-    d_alpha = None if neighbour_d_alpha is None else np.asarray(neighbour_d_alpha)[j_idx - 1]
-    integral = np.zeros_like(p)
+    m = len(neighbour_p)
+    p, push, integral = np.empty((m + 1, 2)), np.empty((m + 1, 2)), np.zeros((m + 1, 2))
+    p[0], p[1:], push[0], push[1:] = own_p, neighbour_p, own_push, neighbour_push
     integral[0] = own_integral
+    gap = p[1:] - p[0]
+    j_idx = np.flatnonzero(np.einsum("mc,mc->m", gap, gap) < params.interaction_range**2) + 1
+    i_idx = np.zeros_like(j_idx)
+    d_alpha = None if neighbour_d_alpha is None else np.asarray(neighbour_d_alpha)[j_idx - 1]
     u, new_integral = control_update(p, integral, push, i_idx, j_idx, goal, params, dt, d_alpha)
     return u[0], new_integral[0]

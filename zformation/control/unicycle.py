@@ -11,7 +11,10 @@ import numpy as np
 def offset_point(poses: np.ndarray, offset: float) -> np.ndarray:
     """h_i = (x_i, y_i) + l (cos θ_i, sin θ_i) (eq. 16): (N, 3) -> (N, 2)."""
     theta = poses[:, 2]
-    return poses[:, :2] + offset * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    h = poses[:, :2].copy()
+    h[:, 0] += offset * np.cos(theta)
+    h[:, 1] += offset * np.sin(theta)
+    return h
 
 
 def offset_velocity_to_unicycle(u: np.ndarray, theta: np.ndarray, offset: float,
@@ -28,7 +31,9 @@ def offset_velocity_to_unicycle(u: np.ndarray, theta: np.ndarray, offset: float,
         v = np.clip(v, -v_max, v_max)
     if omega_max is not None:
         omega = np.clip(omega, -omega_max, omega_max)
-    return np.stack([v, omega], axis=-1)
+    out = np.empty((len(u), 2))
+    out[:, 0], out[:, 1] = v, omega
+    return out
 
 
 def unicycle_to_offset_velocity(inputs: np.ndarray, theta: np.ndarray,
