@@ -8,7 +8,8 @@ planning algorithms." With ``[planner] kind = "path"`` the p_r of eq. (19) comes
   obstacles, each grown by ``inflation`` (the formation's radius, the robot radius and a
   margin), through the config's goal and waypoints in order. A target the inflated map
   cuts off is reported unreachable and the path ends at the reachable graph node nearest
-  to it. Geometry is shapely's (buffer, union, intersects); the search scipy's Dijkstra.
+  to it. Geometry is shapely's (buffer, union, intersects); the search a Dijkstra of our own
+  (scipy's would add 30 MiB to every robot process).
 * **Follow.** p_r is the point ``lookahead`` ahead, along the path, of the projection s of
   the barycentre p̄ of the offset points (pure pursuit). s only grows, is searched within
   two lookaheads of its last value, and stops at the current target until the next
@@ -29,13 +30,13 @@ gets already.
 
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import shapely
-from scipy.sparse.csgraph import dijkstra
 from shapely.geometry import LineString, Point
 from shapely.geometry import Polygon as ShapelyPolygon
 from shapely.ops import nearest_points, unary_union
@@ -146,10 +147,7 @@ def shortest_path(start: np.ndarray, goal: np.ndarray, obstacles: tuple[Obstacle
     shapely.prepare(core)
     free = ~shapely.intersects(core, lines)
     length = np.linalg.norm(nodes[j] - nodes[i], axis=1)
-    graph = np.zeros((n, n))
-    graph[i[free], j[free]] = length[free]
-    graph[j[free], i[free]] = length[free]
-    dist, pred = dijkstra(graph, directed=False, indices=0, return_predecessors=True)
+    dist, pred = _dijkstra(n, i[free], j[free], length[free])
     end, reachable, note = 1, True, ""
     if not np.isfinite(dist[1]):
         reached = np.flatnonzero(np.isfinite(dist))
@@ -162,6 +160,31 @@ def shortest_path(start: np.ndarray, goal: np.ndarray, obstacles: tuple[Obstacle
     while route[-1] != 0:
         route.append(int(pred[route[-1]]))
     return np.array([*head[:-1], *nodes[route[::-1]]]), reachable, note
+
+
+def _dijkstra(n: int, i: np.ndarray, j: np.ndarray, length: np.ndarray
+              ) -> tuple[np.ndarray, list[int]]:
+    """Shortest distances from node 0 over the undirected edges (i, j) of `length`, and
+    each node's predecessor on its shortest path (-1: none). Of nodes at equal distance
+    the higher index goes first (heap keys (distance, -node)): on every config here this
+    picks the same path as scipy's Dijkstra did among mirror-image equals."""
+    adjacent: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+    for a, b, w in zip(i.tolist(), j.tolist(), length.tolist(), strict=True):
+        adjacent[a].append((b, w))
+        adjacent[b].append((a, w))
+    dist, pred = [math.inf] * n, [-1] * n
+    dist[0] = 0.0
+    heap = [(0.0, 0)]
+    while heap:
+        d, negative = heapq.heappop(heap)
+        a = -negative
+        if d > dist[a]:
+            continue
+        for b, w in adjacent[a]:
+            if d + w < dist[b]:
+                dist[b], pred[b] = d + w, a
+                heapq.heappush(heap, (d + w, -b))
+    return np.array(dist), pred
 
 
 def targets(config: Config) -> list[tuple[float, np.ndarray]]:
