@@ -99,13 +99,23 @@ class Launcher:
                 and not (options.zenoh_config or network.zenoh_config))
 
     def run(self) -> int:
+        """Start the fleet and follow it; every child is stopped at the end, also when
+        starting or following fails (a failed launch leaves no process behind)."""
+        try:
+            return self._start_and_follow()
+        except BaseException:
+            self.stop.set()  # no run left to finish: stop every child at once
+            raise
+        finally:
+            self.shutdown()
+
+    def _start_and_follow(self) -> int:
         endpoint = (self.options.listen or self.config.network.world_listen)[0]
         world_args = ["world", "--clock", self.clock, "--expect-recorder"]
         if self.routed():
             self.spawn("router", ["router", "--listen", endpoint], config=False)
             if not _endpoint_ready(endpoint, 15.0):
                 say("launch", f"the router does not listen on {endpoint}")
-                self.shutdown()
                 return 1
             world_args += ["--connect", endpoint]
         else:
@@ -114,7 +124,6 @@ class Launcher:
         world = self.spawn("world", world_args)
         if not _endpoint_ready(endpoint, 15.0):
             say("launch", f"the world does not listen on {endpoint}")
-            self.shutdown()
             return 1
         self.spawn("recorder", ["record", "--out", str(self.out)])
         if self.view_port is not None:
@@ -125,9 +134,7 @@ class Launcher:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
             bus.watch_liveliness(f"zf/{fleet}/alive/robot/*", self.inbox.liveliness)
-            code = self.supervise(world)
-        self.shutdown()
-        return code
+            return self.supervise(world)
 
     def supervise(self, world: Child) -> int:
         """Follow the run (a progress bar on a terminal, else a line every 5 s) until the
