@@ -6,8 +6,11 @@ Each size runs twice: ticks back to back ("hot"), and paced as a 20 Hz robot is,
 sleep of one period between ticks ("paced"): the same work then finds the CPU's caches
 cold, as it does in a fleet of processes on two cores. The Zenoh side (receiving and
 publishing) comes on top: see bench_runtime.py.
-Usage: python bench/bench_robot_tick.py [--robots 4,16,32] [--ticks 200]
-       [--out bench/results/robot_tick.json] [--profile]
+Each figure is the median of --repeat runs, each in a fresh interpreter; --baseline runs
+the same rows with another interpreter whose zformation is an older checkout.
+Usage: python bench/bench_robot_tick.py [--robots 4,16,32] [--ticks 200] [--repeat 3]
+       [--baseline /path/to/old/.venv/bin/python] [--out bench/results/robot_tick.json]
+       [--profile]
 """
 
 from __future__ import annotations
@@ -18,7 +21,10 @@ import json
 import os
 import platform
 import pstats
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from pathlib import Path
@@ -100,23 +106,44 @@ def run(n: int, ticks: int, profile: bool, pause: float = 0.0) -> dict:
             "cpu_us_per_tick": 1e6 * cpu / ticks}
 
 
+def one(python: str, n: int, ticks: int, pause: float) -> dict:
+    """`run` in a fresh interpreter `python` (its own zformation)."""
+    out = subprocess.run([python, __file__, "--one", str(n), "--ticks", str(ticks),
+                          "--pause", str(pause)], capture_output=True, text=True, check=True,
+                         cwd=tempfile.gettempdir())  # not the checkout: it would import it
+    return json.loads(out.stdout)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--robots", default="4,16,32")
     parser.add_argument("--ticks", type=int, default=200)
+    parser.add_argument("--repeat", type=int, default=3, help="runs per figure (median)")
+    parser.add_argument("--baseline", help="interpreter of the older code to run beside")
     parser.add_argument("--out", default="bench/results/robot_tick.json")
-    parser.add_argument("--profile", action="store_true", help="cProfile of the hot runs")
+    parser.add_argument("--profile", action="store_true", help="cProfile of a hot run")
+    parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--pause", type=float, default=0.0, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.one or args.profile:
+        print(json.dumps(run(args.one or 32, args.ticks, args.profile, args.pause)))
+        return
     load_at_start = os.getloadavg()
+    codes = {"current": sys.executable, **({"baseline": args.baseline} if args.baseline
+                                           else {})}
     rows = []
     for n in (int(k) for k in args.robots.split(",")):
-        hot = run(n, args.ticks, args.profile)
-        paced = run(n, args.ticks, False, PERIOD)
-        rows.append({**hot, "hot_cpu_us_per_tick": hot.pop("cpu_us_per_tick"),
-                     "paced_cpu_us_per_tick": paced["cpu_us_per_tick"]})
-        print(f"{n:3d} robots, {rows[-1]['neighbour_states_per_tick']} states a tick: "
-              f"hot {rows[-1]['hot_cpu_us_per_tick']:.0f} µs, paced at 20 Hz "
-              f"{rows[-1]['paced_cpu_us_per_tick']:.0f} µs of CPU per tick", flush=True)
+        for code, python in codes.items():
+            row = {"robots": n, "code": code}
+            for mode, pause in (("hot", 0.0), ("paced", PERIOD)):
+                runs = [one(python, n, args.ticks, pause) for _ in range(args.repeat)]
+                row["neighbour_states_per_tick"] = runs[0]["neighbour_states_per_tick"]
+                row[f"{mode}_runs"] = [r["cpu_us_per_tick"] for r in runs]
+                row[f"{mode}_cpu_us_per_tick"] = statistics.median(row[f"{mode}_runs"])
+            rows.append(row)
+            print(f"{code:8s} {n:3d} robots: hot {row['hot_cpu_us_per_tick']:.0f} µs, paced "
+                  f"at 20 Hz {row['paced_cpu_us_per_tick']:.0f} µs of CPU per tick "
+                  f"(medians of {args.repeat})", flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
                "load_average_at_start": load_at_start}
