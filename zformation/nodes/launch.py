@@ -26,9 +26,9 @@ from tqdm import tqdm
 from zformation.config import Config
 from zformation.net import keys
 from zformation.net.messages import MessageError, Truth
-from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
+from zformation.net.zenoh_session import NetOptions
 from zformation.nodes import status
-from zformation.nodes.common import Deadline, Inbox, say
+from zformation.nodes.common import Deadline, Inbox, open_bus, say
 
 STOP_TIMEOUT = 10.0  # s for a process to exit on its own before it is sent SIGTERM
 RECORDER_TIMEOUT = 30.0  # s for the recorder, last, to write what is still queued for it
@@ -130,7 +130,8 @@ class Launcher:
             self.spawn("view", ["view", "--port", str(self.view_port)])
         for rid in self.config.ids:
             self.spawn(f"robot {rid}", ["robot", "--id", str(rid), "--expect-recorder"])
-        with Bus(zenoh_config(self.config.network, self.options, "launch")) as bus:
+        # a router busy with a large fleet's joins may take long to answer: wait as they do
+        with open_bus(self.config, self.options, "launch") as bus:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
             bus.watch_liveliness(f"zf/{fleet}/alive/robot/*", self.inbox.liveliness)
