@@ -73,8 +73,11 @@ def run(n: int, seconds: float) -> dict:
                            for x, y in points])
     per_tick = np.array([delivered[i] for i in sorted(delivered)]) / ticks
     window_mean = np.mean(window_sizes, axis=0)
-    diff = float(np.nanmax(np.abs(launched.poses[:, :, :2] - batch.poses[:, :, :2])))
-    return {"robots": n, "ticks": ticks, "wall_s": wall, "ticks_per_second": ticks / wall,
+    common = min(len(launched.poses), len(batch.poses))  # a launch may end a tick short
+    diff = float(np.nanmax(np.abs(launched.poses[:common, :, :2] - batch.poses[:common, :, :2])))
+    return {"robots": n, "ticks": ticks, "batch_ticks": len(batch.ticks) - 1,
+            "launch_stderr_tail": done.stderr.strip().splitlines()[-6:],
+            "wall_s": wall, "ticks_per_second": ticks / wall,
             "reports": len(delivered),
             "delivered_per_tick_mean": float(per_tick.mean()),
             "delivered_per_tick_max": float(per_tick.max()),
@@ -110,7 +113,8 @@ def main() -> None:
               f"{row['subscribed_robots_mean']:.1f}, max {row['subscribed_robots_max']:.0f}; "
               f"all-to-all would be {n - 1}); "
               f"{row['ticks_per_second']:.1f} ticks/s; launch vs batch max "
-              f"{row['max_deviation_from_batch_m']:.2e} m", flush=True)
+              f"{row['max_deviation_from_batch_m']:.2e} m over {row['ticks']} of "
+              f"{row['batch_ticks']} ticks", flush=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 
 
