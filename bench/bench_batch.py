@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from machine import machine_facts
 
 
 def scenario(n: int, duration: float) -> str:
@@ -82,8 +82,7 @@ def main() -> None:
         print(f"{n:5d} robots: {best['ticks_per_second']:9.0f} ticks/s, "
               f"{best['real_time_factor']:7.1f}x real time, peak RSS "
               f"{best['peak_rss_mib']:6.0f} MiB, log {best['log_mib']:.1f} MiB", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+    machine = machine_facts()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 

@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from machine import machine_facts
 
 N = 2000
 CHILD = r"""
@@ -97,9 +98,7 @@ def main() -> None:
         print(f"{subscribers} subscriber(s), bursts of {burst:2d}: publisher "
               f"{row['publisher_cpu_us_per_put']:.0f} us CPU per put, subscriber "
               f"{row['subscriber_cpu_us_per_message']:.0f} us CPU per message", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
-               "load_average_at_start": os.getloadavg()[0]}
+    machine = machine_facts(load_average_at_start=os.getloadavg()[0])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 

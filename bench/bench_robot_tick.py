@@ -19,7 +19,6 @@ import argparse
 import cProfile
 import json
 import os
-import platform
 import pstats
 import statistics
 import subprocess
@@ -28,6 +27,8 @@ import tempfile
 import time
 import tomllib
 from pathlib import Path
+
+from machine import machine_facts
 
 from zformation.config import parse_config
 from zformation.net import cells
@@ -144,9 +145,7 @@ def main() -> None:
             print(f"{code:8s} {n:3d} robots: hot {row['hot_cpu_us_per_tick']:.0f} µs, paced "
                   f"at 20 Hz {row['paced_cpu_us_per_tick']:.0f} µs of CPU per tick "
                   f"(medians of {args.repeat})", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
-               "load_average_at_start": load_at_start}
+    machine = machine_facts(load_average_at_start=load_at_start)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "ticks": args.ticks,
                                           "rows": rows}, indent=2))

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import socket
 import subprocess
@@ -29,6 +28,7 @@ import time
 from pathlib import Path
 
 import msgpack
+from machine import machine_facts
 
 PING = r"""
 import sys, time, threading, zenoh
@@ -257,9 +257,7 @@ def main() -> None:
             row["code"], row["sets"] = code, list(sets)
             rows.append(row)
             print(describe(code, row, pp), flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
-               "load_average_at_start": load_at_start}
+    machine = machine_facts(load_average_at_start=load_at_start)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "ping_pong": pp, "rows": rows},
                                          indent=2))

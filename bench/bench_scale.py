@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -23,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import machine_facts
 
 from zformation.config import load_config
 from zformation.net.cells import pose_cell, subscription, window
@@ -95,8 +94,7 @@ def main() -> None:
     parser.add_argument("--out", default="bench/results/scale.json")
     args = parser.parse_args()
     rows = []
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d")}
+    machine = machine_facts()
     for n in (int(s) for s in args.sizes.split(",")):
         try:
             row = run(n, args.seconds)

@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_runtime import launch  # noqa: E402
+from machine import machine_facts
 
 VARIANTS = {
     "star, 4 groups (default)": (),
@@ -52,9 +51,7 @@ def main() -> None:
               f"{lat['p99'] * 1e3 if lat else float('nan'):.1f} ms; missed {missed}; world "
               f"{p['world']['cpu_percent_mean']:.0f} %, router "
               f"{p.get('router', {}).get('cpu_percent_mean', 0):.0f} % of a core", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
-               "load_average_at_start": load_at_start}
+    machine = machine_facts(load_average_at_start=load_at_start)
     Path(args.out).write_text(json.dumps({"machine": machine, "robots": args.robots,
                                           "rows": rows}, indent=2))
 

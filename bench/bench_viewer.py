@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from collections import Counter
 from pathlib import Path
+
+from machine import machine_facts
 
 DURATION = {4: 30.0, 64: 15.0, 1024: 8.0}  # s simulated per run
 
@@ -78,9 +78,7 @@ def main() -> None:
               f"{off['ticks_per_second']:.1f} -> {on['ticks_per_second']:.1f}), "
               f"log {off['log_mib']:7.2f} -> {on['log_mib']:7.2f} MiB "
               f"({on['log_mib'] / off['log_mib']:.2f}x)", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-               "python": platform.python_version(), "date": time.strftime("%Y-%m-%d"),
-               "note": "shared with other jobs while it ran"}
+    machine = machine_facts(note="shared with other jobs while it ran")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 
