@@ -3,6 +3,7 @@ or on Zenoh's own pools ("zenoh"), seen in the node's threads in /proc."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
@@ -25,7 +26,10 @@ def test_a_robot_runs_its_session_on_the_threads_asked_for(processes, free_port,
     wait_listening(free_port, 15.0)
     robot = processes.start(zf("robot", FIG5, "--id", "0", *net_set(free_port),
                                "--set", f'network.zenoh_threads="{kind}"'), "robot")
-    robot.wait_line(r"up, waiting for the world", 30.0)
+    deadline = time.monotonic() + 30.0  # until its session is open (its threads named)
+    while not expected <= zenoh_threads(robot.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)  # a session's runtimes all start as it opens: none comes later
     assert expected <= zenoh_threads(robot.pid)
     if kind == "shared":
         assert zenoh_threads(robot.pid) == {"app"}
