@@ -255,8 +255,7 @@ def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes,
     assert "links all of fleet paper: {'loss': '100%'}" in impair.stdout, impair.stdout
     launch.wait_event("world", "impair", 10, links=None, change={"loss": "100%"})
     for i in IDS:
-        launch.wait_line(rf"\[robot {i} \d+\] links from all changed: \{{'loss': '100%'\}}",
-                         10)
+        launch.wait_event("robot", "impair", 10, robot=i, links=None, change={"loss": "100%"})
     assert launch.wait(120) == 0, launch.text()
 
     log = read_run_log(out)

@@ -7,7 +7,6 @@ too long for the suite on two cores.)
 
 from __future__ import annotations
 
-import re
 import sys
 
 import pytest
@@ -45,12 +44,10 @@ def test_realtime_run_loses_nothing(processes, free_port, tmp_path):
     launch = processes.start([sys.executable, "-m", "zformation", "launch", str(config),
                               "--out", str(out), "--clock", "realtime", "--json"], "launch")
     assert launch.wait(240) == 0, launch.text()[-3000:]
-    text = launch.text()
-    # the world's count from its status event; the robots' from their exit lines (the robot
-    # node has no status events yet)
-    sent = [launch.wait_event("world", "end", 1)["sent"]]
-    sent += [int(n) for n in re.findall(r"\[robot \d+ \d+\].*? sent (\d+) messages", text)]
-    assert len(sent) == ROBOTS + 1, text[-3000:]  # the world and every robot said it
+    # what the world and every robot say they sent, in their end status events
+    ends = [e for e in launch.events() if e["event"] == "end" and e["role"] in ("world", "robot")]
+    assert sorted(e.get("robot", -1) for e in ends) == [-1, *range(ROBOTS)], ends
+    sent = [e["sent"] for e in ends]
     meta = read_raw(out).metadata["zformation.recorder"]
     assert int(meta["received"]) == int(meta["written"]) == sum(sent)
     recorder = launch.wait_event("recorder", "end", 1)

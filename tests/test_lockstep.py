@@ -25,7 +25,7 @@ def test_a_token_without_a_robot_is_left_out_after_the_lockstep_timeout(processe
             *net_set(free_port)]
     out = tmp_path / "run.mcap"
     world = processes.start(zf("world", FIG5, "--clock", "lockstep", "--expect-recorder",
-                               *sets), "world")
+                               "--json", *sets), "world")
     wait_listening(free_port, STARTUP)
     recorder = processes.start(zf("record", FIG5, "--out", out, *sets), "recorder")
     net = NetworkConfig(world_listen=(endpoint(free_port),))
@@ -33,8 +33,7 @@ def test_a_token_without_a_robot_is_left_out_after_the_lockstep_timeout(processe
         impostor.token(keys.alive_key(FLEET, "robot", 3))
         robots = [processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
                   for i in (0, 1, 2)]
-        world.wait_line(r"robot 3 sent no command for tick 0 in 1.5 s: left out of the run",
-                        STARTUP)
+        world.wait_event("world", "unresponsive", STARTUP, robot=3, tick=0, waited=1.5)
         assert world.wait(STARTUP) == 0, world.text()
     for robot in robots:
         assert robot.wait(30) == 0, robot.text()

@@ -7,7 +7,6 @@ loopback port, and reads the recorder's log (log time = arrival at the recorder)
 from __future__ import annotations
 
 import os
-import re
 import signal
 import time
 
@@ -95,18 +94,15 @@ def test_a_paused_world_skips_ticks_and_a_paused_robot_skips_stale_senses(proces
     assert detail["missed_periods"] >= 6 * len(IDS), detail
     log = read_run_log(out)
     assert log.ticks[-1] == round(seconds / PERIOD)  # the physics went on through the pause
-    text = proc.text()
+    ends = {e["robot"]: e for e in proc.events() if (e["role"], e["event"]) == ("robot", "end")}
+    assert sorted(ends) == list(IDS), proc.events()
     # the robots accepted the jump in ticks (no "future_tick" rejections) ...
-    exits = re.findall(r"\[robot (\d) \d+\] exiting; sent \d+ messages; skipped (\d+) stale "
-                       r"senses; rejected (\d+) messages", text)
-    assert sorted(int(r) for r, _, _ in exits) == list(IDS), text
-    assert all(int(rejected) == 0 for _, _, rejected in exits), text
+    assert all(e["rejected"] == {} for e in ends.values()), ends
     # ... and robot 2 acted on its newest sense only once it ran again
-    stale = {int(r): int(s) for r, s, _ in exits}
+    stale = {rid: e["stale_senses"] for rid, e in ends.items()}
     assert stale[2] >= 3, stale
     # every robot said the world went silent, and that it came back
     for rid in IDS:
-        said = re.findall(rf"\[robot {rid} \d+\] (no sense from the world for 0.3 s|senses "
-                          r"from the world again)", text)
-        assert said[:2] == ["no sense from the world for 0.3 s", "senses from the world again"], (
-            rid, said)
+        said = [(e["silent"], e["timeout"]) for e in proc.events()
+                if (e["role"], e["event"], e.get("robot")) == ("robot", "senses", rid)]
+        assert said[:2] == [(True, 0.3), (False, 0.3)], (rid, said)

@@ -60,17 +60,11 @@ STARTUP = 60.0  # s for processes to start and find each other on a loaded machi
 DETECT = 1.0  # s: the issue's bound for noticing a crashed process
 TRAJECTORY_TOL = 1e-6  # m
 FUZZ_PER_KEY = 10_000
-REJECTED = re.compile(r"rejected (\d+) messages (\{.*\})")
 
 
-def rejected_line(text: str, who: str) -> tuple[int, dict[str, int]]:
-    """(N, {reason: count}) of a process's "rejected N messages {...}" line."""
-    matches = REJECTED.findall(text)
-    assert matches, f"{who} printed no 'rejected N messages {{...}}' line:\n{text[-3000:]}"
-    total, reasons = matches[-1]
-    counts = json.loads(reasons.replace("'", '"'))
-    assert int(total) == sum(counts.values()), (who, total, counts)
-    return int(total), counts
+def robot_end(robot, rid: int) -> dict:
+    """The `end` status event of a robot started with --json (it has exited)."""
+    return robot.wait_event("robot", "end", 1, robot=rid)
 
 
 def _p(obj) -> bytes:
@@ -211,8 +205,8 @@ def running_fleet(processes, port: int, sets: list[str], clock: str, ticks: int,
     wait_listening(port, STARTUP)
     with Observer(port) as obs:
         obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-                  for i in IDS}
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, "--json", *sets),
+                                     f"robot {i}") for i in IDS}
         obs.wait_event("start", STARTUP)
         obs.wait_tick(ticks, STARTUP)
         yield world, robots, obs
@@ -267,7 +261,8 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
 @pytest.mark.parametrize(("clock", "duration"), [("lockstep", 20), ("realtime", 6)])
 def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
                                                                duration):
-    """SIGKILL the world: every robot says "world lost" within 1 s and sends no command;
+    """SIGKILL the world: every robot notices (status event `world`, not alive) within 1 s
+    and sends no command;
     a new world on the same router runs the scenario with all four robots to the end.
     (The routed star of `launch`: a router of its own, the world one of its clients.)"""
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
@@ -277,7 +272,7 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
         world.popen.kill()
         noticed = {}
         for rid, robot in robots.items():
-            robot.wait_line(r"world lost: no more commands until it is back", 10)
+            robot.wait_event("robot", "world", 10, robot=rid, alive=False)
             noticed[rid] = time.monotonic() - killed_at
         all_noticed = time.monotonic()
         obs.wait_for("the world's token gone", lambda: f"zf/{FLEET}/alive/world"
@@ -301,10 +296,11 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
     assert start.detail["robots"] == list(IDS), start.detail
     assert end.detail["completed"] is True, end.detail
     assert again.wait(30) == 0, again.text()
-    for robot in robots.values():
+    for rid, robot in robots.items():
         assert robot.wait(30) == 0, robot.text()
-        assert "world is up" in robot.text().split("world lost", 1)[1], robot.text()
-    print(f"\n[{clock}] world SIGKILLed: robots said 'world lost' after "
+        seen = [e["alive"] for e in robot.events() if e["event"] == "world"]
+        assert False in seen and True in seen[seen.index(False):], (rid, seen)  # lost, back
+    print(f"\n[{clock}] world SIGKILLed: robots noticed it after "
           + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in noticed.items())
           + f"; no command for {back_at - all_noticed:.1f} s until the new world")
     assert max(noticed.values()) <= DETECT, noticed
@@ -321,8 +317,10 @@ def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
         for rid, robot in robots.items():
             assert robot.wait(10) == 0, robot.text()
             exited[rid] = time.monotonic() - killed_at
-            assert "world lost" in robot.text(), robot.text()
-            rejected_line(robot.text(), f"robot {rid}")
+            last = robot.events()[-2:]  # it exits on the world's loss: its end comes next
+            assert [(e["event"], e.get("alive")) for e in last] == [("world", False),
+                                                                    ("end", None)], last
+            assert last[1]["rejected"] == {}, last
     print("\n[on_world_lost=exit] robots exited (status 0) after "
           + ", ".join(f"{rid}: {s * 1e3:.0f} ms" for rid, s in exited.items()))
     assert max(exited.values()) <= 2 * DETECT, exited
@@ -744,8 +742,7 @@ sys.exit(main())
 class FuzzRun:
     sent: dict[str, dict[str, int]]
     summary: dict
-    ends: dict[str, dict]  # the world's and the recorder's "end" status events
-    robots: dict[int, str]  # stderr texts
+    ends: dict[str, dict]  # the "end" status events: "world", "recorder", "robot 0", ...
     codes: dict[str, int]
     log: object  # RunLog
     batch: object  # RunLog
@@ -820,7 +817,7 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         wait_listening(port, STARTUP)
         fuzzer = procs.start([sys.executable, str(script), endpoint(port), FLEET,
                               ",".join(map(str, IDS)), str(FUZZ_PER_KEY), "6"], "fuzzer")
-        robots = {i: procs.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
+        robots = {i: procs.start(zf("robot", FIG5, "--id", i, "--json", *sets), f"robot {i}")
                   for i in IDS}
         fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
         recorder = procs.start(zf("record", FIG5, "--out", out, "--json", *sets), "recorder")
@@ -839,22 +836,17 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         summary = json.loads(summary_line)
         assert "error" not in summary, summary
         ends = {"world": world.wait_event("world", "end", 1),
-                "recorder": recorder.wait_event("recorder", "end", 1)}
-        return FuzzRun(summary["sent"], summary, ends,
-                       {i: r.text() for i, r in robots.items()}, codes, read_run_log(out),
-                       batch)
+                "recorder": recorder.wait_event("recorder", "end", 1),
+                **{f"robot {i}": robot_end(r, i) for i, r in robots.items()}}
+        return FuzzRun(summary["sent"], summary, ends, codes, read_run_log(out), batch)
     finally:
         procs.cleanup()
 
 
 def rejected_by(run: FuzzRun, who: str) -> tuple[int, dict[str, int]]:
-    """(N, {reason: count}) that `who` reported rejecting: the world's and the recorder's
-    status events; a robot's last "rejected N messages {...}" line (robots have no status
-    events yet)."""
-    if who in run.ends:
-        counts = run.ends[who]["rejected"]
-        return sum(counts.values()), counts
-    return rejected_line(run.robots[int(who.split()[1])], who)
+    """(N, {reason: count}) that `who` reported rejecting in its `end` status event."""
+    counts = run.ends[who]["rejected"]
+    return sum(counts.values()), counts
 
 
 @pytest.mark.slow
@@ -902,7 +894,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     total, reasons = rejected_by(fuzz_run, "recorder")
     assert total == must, (must, total, reasons)
     report.append(f"recorder: {total} {reasons}")
-    for rid in fuzz_run.robots:
+    for rid in IDS:
         # A robot silently drops states of ticks it is done with (genuine re-sends look the
         # same) and its own id looped back; everything else the fuzzer sent it must count.
         must = fuzz_total(sent, f"zf/{FLEET}/robot/{rid}/sense")
@@ -921,7 +913,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     # ... and the log says the same: robots in their last /links report, world, recorder
     in_log = rejections(fuzz_run.log)
     summary = format_summary(compute_metrics(fuzz_run.log))  # what `analyze` prints
-    for who in ("world", "recorder", *(f"robot {rid}" for rid in fuzz_run.robots)):
+    for who in ("world", "recorder", *(f"robot {rid}" for rid in IDS)):
         total, reasons = rejected_by(fuzz_run, who)
         assert in_log[who] == reasons, (who, in_log.get(who))
         assert f"messages rejected by {who}: {total} " in summary, summary
@@ -1004,8 +996,8 @@ def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
         obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-                  for i in IDS}
+        robots = {i: processes.start(zf("robot", FIG5, "--id", i, "--json", *sets),
+                                     f"robot {i}") for i in IDS}
         _, truth = obs.wait_tick(20, STARTUP)
         tick = truth.tick + ahead
         forged = Sense(1, tick, tick * DT, pose_of(truth, 1), (), "lockstep", IDS)
@@ -1015,7 +1007,7 @@ def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
     assert end.detail["completed"] is True
     assert world.wait(30) == 0
     assert robots[1].wait(30) == 0
-    assert rejected_line(robots[1].text(), "robot 1")[1].get("future_tick", 0) >= 1
+    assert robot_end(robots[1], 1)["rejected"].get("future_tick", 0) >= 1
 
 
 def _log_with(tmp_path: Path, source: Path, extra: list[tuple[str, bytes]]) -> Path:

@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", type=int, required=True, help="robot id")
     p.add_argument("--expect-recorder", action="store_true",
                    help="join (declare the liveliness token) only once a recorder is up")
+    p.add_argument("--json", action="store_true", help=JSON_HELP)
 
     p = sub.add_parser("record", help="record every key of the fleet to MCAP")
     _config_args(p)

@@ -80,7 +80,7 @@ class Launcher:
     def spawn(self, role: str, args: list[str], config: bool = True) -> Child:
         cmd = [sys.executable, "-m", "zformation", *args,
                *((*self.config_args, *self._net_args()) if config else ())]
-        if status.enabled() and not role.startswith("robot") and role != "router":
+        if status.enabled() and role != "router":
             cmd.append("--json")  # the children's status lines join ours on stdout
         child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
                                              start_new_session=True))

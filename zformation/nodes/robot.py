@@ -17,6 +17,7 @@ from zformation.config import Config
 from zformation.net import keys
 from zformation.net.cells import Cell
 from zformation.net.zenoh_session import Bus, Pending
+from zformation.nodes import status
 from zformation.nodes.common import Inbox, Item, say, sync_with_recorder
 from zformation.nodes.robot_core import Out, RobotCore
 
@@ -83,7 +84,9 @@ class RobotNode:
         self.expect_recorder = expect_recorder
         self.fleet = config.scenario.name
         self.role = f"robot {robot_id}"
-        self.core = RobotCore(config, robot_id, log=lambda line: say(self.role, line))
+        self.core = RobotCore(config, robot_id, log=lambda line: say(self.role, line),
+                              emit=lambda event, **fields: status.emit(
+                                  "robot", event, robot=robot_id, **fields))
         self.inbox = Inbox()
         self.joined = False  # our liveliness token declared
         self.recorder_alive = False
@@ -134,6 +137,8 @@ class RobotNode:
         say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {core.stale_senses} "
                        f"stale senses; rejected {core.rejected.total} messages "
                        f"{core.rejected.to_dict()}")
+        status.emit("robot", "end", robot=self.id, sent=self.bus.sent, delivered=core.delivered,
+                    stale_senses=core.stale_senses, rejected=core.rejected.to_dict())
         return 0
 
     def _newest_sense_only(self, batch: list[Item]) -> list[Item]:

@@ -55,8 +55,11 @@ class RobotCore:
     """Robot `robot_id`'s whole behaviour; every input returns the messages to publish."""
 
     def __init__(self, config: Config, robot_id: int, clock: Clock | None = None,
-                 log: Callable[[str], None] = lambda line: None):
+                 log: Callable[[str], None] = lambda line: None,
+                 emit: Callable[..., None] = lambda event, **fields: None):
+        """`log`: a line for people; `emit(event, **fields)`: the same as a status event."""
         self.config, self.id, self.clock, self.log = config, robot_id, clock or Clock(), log
+        self.emit = emit
         self.members_known = frozenset(config.ids)
         self.side = config.runtime.cell_side(config.control.interaction_range)
         self.rate = config.control.rate
@@ -198,6 +201,7 @@ class RobotCore:
             self.log(f"impair rejected: {exc}")
             return []
         self.log(f"links from {sources or 'all'} changed: {impair.change}")
+        self.emit("impair", links=sources, change=impair.change)
         return []
 
     def on_peer(self, robot_id: int, alive: bool) -> list[Out]:
@@ -212,6 +216,7 @@ class RobotCore:
 
     def on_world(self, alive: bool) -> None:
         self.world_alive = alive
+        self.emit("world", alive=alive)
         if alive:
             self.log("world is up")
             return
@@ -412,4 +417,5 @@ class RealTime:
             self.world_silent = silent
             core.log(f"no sense from the world for {timeout:g} s" if silent
                      else "senses from the world again")
+            core.emit("senses", silent=silent, timeout=timeout)
         return []

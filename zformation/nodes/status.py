@@ -8,9 +8,15 @@ thing another program may wait for or check, e.g.
 * world: ``joined`` / ``left`` (``robot``), ``impair`` (``links``, ``change``), ``start``
   (``clock``, ``duration``, ``robots``), ``end`` (``completed``, ``t``, ``ticks``, ``sent``,
   ``rejected``);
+* robot (each with ``robot``, its id): ``world`` (``alive``: the world's token came or
+  went), ``senses`` (``silent``, ``timeout``: real time, a world up but silent for
+  ``runtime.world_timeout``, and back), ``impair`` (``links``: the senders whose links to
+  it changed, None for all; ``change``), ``end`` (``sent``, ``delivered``,
+  ``stale_senses``, ``rejected``);
 * recorder: ``recording`` (``out``), ``end`` (``received``, ``written``, ``rejected``);
 * launch: ``started`` (``child``, ``child_pid``), ``summary`` (``out``, ``code``,
-  ``figure``, ``metrics``: as ``zformation analyze --json``);
+  ``figure``, ``metrics``: as ``zformation analyze --json``); with ``--json`` its world,
+  recorder and robots write theirs on the same stdout;
 * router: ``listening`` (``endpoints``).
 """
 
