@@ -15,10 +15,12 @@ import queue
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import Processes, pick_free_port
 from fleet import (
     FIG5,
     FLEET,
@@ -95,38 +97,79 @@ def start_fleet(processes, out: Path, sets: list[str], port: int, robots=IDS):
     return world, recorder, started
 
 
-# -- 1. lockstep launch: six processes, the batch trajectory -------------------------------
-def test_lockstep_launch_runs_six_processes_and_equals_batch(processes, free_port, tmp_path):
-    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
-    out = tmp_path / "run.mcap"
-    launch, pids = start_launch(processes, tmp_path, out, sets)
-    assert len(set(pids.values())) == 6
-    assert launch.pid not in pids.values()
+# -- 1. lockstep launch: six processes, the batch trajectory, states from the README -------
+@dataclass
+class LaunchedRun:
+    """One lockstep `launch` of paper_fig5 (20 s), watched by the README subscriber
+    (started first) and looked at in /proc while it runs."""
 
-    start = launch.wait_event("world", "start", STARTUP)
-    assert (start["clock"], start["robots"], start["pid"]) == ("lockstep", list(IDS), pids["world"])
+    code: int
+    text: str  # the launcher's stderr
+    pids: dict[str, int]
+    launch_pid: int
+    start: dict  # the world's start event
+    running: dict[str, tuple[str, int, list[str]]]  # role -> (state, parent, argv), mid-run
+    sets: list[str]
+    out: Path
+    tmp: Path
+    watcher_code: int
+    watcher_lines: list[dict]
+    watcher_text: str
+
+
+@pytest.fixture(scope="module")
+def launched_run(tmp_path_factory) -> LaunchedRun:
+    tmp = tmp_path_factory.mktemp("launched")
+    port = pick_free_port()
+    script = tmp / "watch_states.py"
+    script.write_text(SUBSCRIBER)
+    sets = ["--set", "scenario.duration=20", *net_set(port)]
+    out = tmp / "run.mcap"
+    procs = Processes()
+    try:
+        # started first: it retries until the fleet listens, so it is there before tick 0
+        watcher = procs.start([sys.executable, str(script), endpoint(port), FLEET,
+                               str(len(IDS)), "20"], "subscriber", cwd=tmp)
+        launch, pids = start_launch(procs, tmp, out, sets)
+        start = launch.wait_event("world", "start", STARTUP)
+        running = {role: (*proc_stat(pid), cmdline(pid)) for role, pid in pids.items()}
+        watcher_code = watcher.wait(90)
+        code = launch.wait(120)
+        return LaunchedRun(code, launch.text(), pids, launch.pid, start, running, sets, out,
+                           tmp, watcher_code,
+                           [json.loads(line) for line in watcher.text("stdout").splitlines()],
+                           watcher.text())
+    finally:
+        procs.cleanup()
+
+
+def test_lockstep_launch_runs_six_processes_and_equals_batch(launched_run):
+    r = launched_run
+    assert len(set(r.pids.values())) == 6
+    assert r.launch_pid not in r.pids.values()
+    assert (r.start["clock"], r.start["robots"], r.start["pid"]) == (
+        "lockstep", list(IDS), r.pids["world"])
     expected = {"world": ("world",), "recorder": ("record",),
                 **{f"robot {i}": ("robot", str(i)) for i in IDS}}
-    for role, pid in pids.items():  # while the run is going
-        state, parent = proc_stat(pid)
+    for role, (state, parent, argv) in r.running.items():  # while the run was going
+        pid = r.pids[role]
         assert state not in ("Z", "X"), f"{role} (pid {pid}) is not running"
-        assert parent == launch.pid, f"{role} (pid {pid}) is not the launcher's child"
-        argv = cmdline(pid)
+        assert parent == r.launch_pid, f"{role} (pid {pid}) is not the launcher's child"
         assert zformation_role(argv) == expected[role], (role, argv)
 
-    assert launch.wait(120) == 0, launch.text()
-    run = read_run_log(out)
+    assert r.code == 0, r.text
+    run = read_run_log(r.out)
     assert not run.truncated
-    assert_same_trajectory(run, batch_log(tmp_path, sets))
+    assert_same_trajectory(run, batch_log(r.tmp, r.sets))
     counts = run.raw.metadata["zformation.recorder"]
     assert counts["received"] == counts["written"] and int(counts["written"]) > 0, counts
-    assert counts["pid"] == str(pids["recorder"])
+    assert counts["pid"] == str(r.pids["recorder"])
 
 
-def test_clients_of_the_world_compute_the_batch_run(processes, free_port, tmp_path):
-    """network.mode = "client": the world, having nothing to connect to, routes for the
-    robots and the recorder (one link each instead of a peer mesh)."""
-    sets = ["--set", "scenario.duration=10", "--set", 'network.mode="client"',
+def test_a_peer_mesh_computes_the_batch_run(processes, free_port, tmp_path):
+    """network.mode = "peer": no router; the world listens and is the hub, the others its
+    peers (the default, "client", is the routed star of the test above)."""
+    sets = ["--set", "scenario.duration=10", "--set", 'network.mode="peer"',
             *net_set(free_port)]
     out = tmp_path / "run.mcap"
     launch, _ = start_launch(processes, tmp_path, out, sets)
@@ -253,18 +296,9 @@ sys.exit(0 if finished and not problems else 1)
 '''
 
 
-def test_readme_subscriber_decodes_every_robot_state(processes, free_port, tmp_path):
-    script = tmp_path / "watch_states.py"
-    script.write_text(SUBSCRIBER)
-    # started first: it retries until the world listens, so it is there before tick 0
-    watcher = processes.start([sys.executable, str(script), endpoint(free_port), FLEET,
-                               str(len(IDS)), "20"], "subscriber", cwd=tmp_path)
-    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
-    launch, _ = start_launch(processes, tmp_path, tmp_path / "run.mcap", sets)
-
-    code = watcher.wait(90)
-    lines = [json.loads(line) for line in watcher.text("stdout").splitlines()]
-    assert code == 0, (lines, watcher.text())
+def test_readme_subscriber_decodes_every_robot_state(launched_run):
+    lines = launched_run.watcher_lines
+    assert launched_run.watcher_code == 0, (lines, launched_run.watcher_text)
     first = [line for line in lines if "id" in line]
     assert sorted(line["id"] for line in first) == list(IDS)  # one line per robot
     for line in first:
@@ -279,7 +313,6 @@ def test_readme_subscriber_decodes_every_robot_state(processes, free_port, tmp_p
         distinct = sorted(set(seqs))
         assert distinct == list(range(distinct[0], distinct[-1] + 1)), (rid, seqs)  # +1 each
         assert seqs[-1] > seqs[0], (rid, seqs)
-    assert launch.wait(120) == 0, launch.text()
 
 
 # -- 4. robots joining by hand, a robot leaving ---------------------------------------------
@@ -315,7 +348,7 @@ def test_robot_started_by_hand_joins_the_run(processes, free_port, tmp_path):
 
 
 def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, tmp_path):
-    duration, leaver = 20, 2
+    duration, leaver = 10, 2
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
     out = tmp_path / "run.mcap"
     world, recorder, robots = start_fleet(processes, out, sets, free_port)

@@ -31,7 +31,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,9 +172,15 @@ def sync(publisher: zenoh.Session, key: str, inbox: Inbox, tag: str) -> None:
 
 
 def assert_denied_then_allowed(
-    publisher: zenoh.Session, inbox: Inbox, denied_key: str, allowed_key: str, tag: str
+    publisher: zenoh.Session,
+    inbox: Inbox,
+    denied_key: str,
+    allowed_key: str,
+    tag: str,
+    quiet: bool = True,
 ) -> None:
-    """``denied_key`` is dropped; ``allowed_key`` put after it, on the same session, arrives."""
+    """``denied_key`` is dropped; ``allowed_key`` put after it, on the same session, arrives.
+    quiet=False: the caller waits the QUIET time itself (once for many cases)."""
     forged = f"forged-{tag}".encode()
     after = f"after-{tag}".encode()
     publisher.put(denied_key, forged)
@@ -185,9 +191,10 @@ def assert_denied_then_allowed(
     # Same session, same link, same router, same priority: the forged put, had it been
     # forwarded, would have arrived first. Nothing may show up later either.
     assert not inbox.has(denied_key, forged), f"{denied_key} was forwarded"
-    assert not inbox.wait_for(lambda s: (denied_key, forged) in s, QUIET), (
-        f"{denied_key} was forwarded"
-    )
+    if quiet:
+        assert not inbox.wait_for(lambda s: (denied_key, forged) in s, QUIET), (
+            f"{denied_key} was forwarded"
+        )
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -438,11 +445,23 @@ def test_role_table(fleet: Fleet) -> None:
     with (
         session(client_config(fleet, "recorder")) as recorder,
         subscribed(recorder, f"{ROOT}/**") as inbox,
+        ExitStack() as stack,
     ):
+        sessions = {
+            cert: stack.enter_context(session(client_config(fleet, cert)))
+            for cert in dict.fromkeys(cert for cert, _, _ in ROLE_CASES)
+        }
         for i, (cert, denied, allowed) in enumerate(ROLE_CASES):
-            with session(client_config(fleet, cert)) as s:
-                sync(s, allowed, inbox, f"role{i}")
-                assert_denied_then_allowed(s, inbox, denied, allowed, f"role{i}")
+            sync(sessions[cert], allowed, inbox, f"role{i}")
+            assert_denied_then_allowed(
+                sessions[cert], inbox, denied, allowed, f"role{i}", quiet=False
+            )
+        # the sessions still open: one quiet time for every forged put
+        forged = {(denied, f"forged-role{i}".encode())
+                  for i, (_, denied, _) in enumerate(ROLE_CASES)}
+        assert not inbox.wait_for(lambda s: bool(forged & set(s)), QUIET), (
+            "a forgery was forwarded"
+        )
 
 
 @needs_openssl
