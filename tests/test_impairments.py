@@ -161,6 +161,7 @@ def test_lockstep_diagnostics_and_truth_equal_the_batch_run(processes, tmp_path)
     assert all(st["dropped"] > 0 for st in got.values())  # the impairments were applied
 
 
+@pytest.mark.slow
 def test_lockstep_equals_batch_when_ages_reach_the_neighbour_timeout(processes, tmp_path):
     overrides = ["scenario.duration=10", "links.loss=0.5", "runtime.neighbour_timeout=0.25"]
     try:
@@ -381,12 +382,22 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     (["--delay=-5ms"], "--delay"),
     (["--loss", "150%"], "--loss"),
 ])
-def test_bad_sweep_arguments_are_one_line_and_status_2(tmp_path, args, key):
+def test_bad_sweep_arguments_are_one_line_and_status_2(zformation_main, tmp_path, args, key):
     out = tmp_path / "sweep"
-    done = subprocess.run(zf("sweep", FIG5, *args, "--out", out, *net_set(pick_free_port())),
+    code, stdout, stderr = zformation_main("sweep", FIG5, *args, "--out", out)
+    assert_bad_sweep(code, stdout, stderr, key, out)
+
+
+def test_bad_sweep_arguments_through_the_real_entry_point(tmp_path):
+    out = tmp_path / "sweep"
+    done = subprocess.run(zf("sweep", FIG5, "--loss", "150%", "--out", out),
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert done.returncode == 2, (done.stdout, done.stderr)
-    lines = done.stderr.strip().splitlines()
+    assert_bad_sweep(done.returncode, done.stdout, done.stderr, "--loss", out)
+
+
+def assert_bad_sweep(code: int, stdout: str, stderr: str, key: str, out: Path) -> None:
+    assert code == 2, (stdout, stderr)
+    lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"zformation sweep: error: {key}"), lines
-    assert done.stdout == ""
+    assert stdout == ""
     assert not out.exists()  # nothing was run

@@ -47,6 +47,7 @@ def end_detail(out) -> dict:
     return ends[-1].detail
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_senses_go_in_phase_groups_staggered_or_together(processes, free_port, tmp_path):
     # (the recorder's view of when senses went out, on a shared machine: so loosely)
@@ -72,6 +73,7 @@ def test_senses_go_in_phase_groups_staggered_or_together(processes, free_port, t
     assert np.abs(np.median(sense_offsets(out), axis=0)).max() < 0.006
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_a_paused_world_skips_ticks_and_a_paused_robot_skips_stale_senses(processes,
                                                                          free_port, tmp_path):

@@ -212,7 +212,7 @@ def running_fleet(processes, port: int, sets: list[str], clock: str, ticks: int,
         yield world, robots, obs
 
 
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+@pytest.mark.parametrize("clock", ["lockstep", pytest.param("realtime", marks=pytest.mark.slow)])
 def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     """SIGKILL robot 1: the world logs it gone within 1 s and freezes its pose, the others
     go on; a new `zformation robot --id 1` joins again and moves; the run completes."""
@@ -258,7 +258,8 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     assert line_after <= DETECT and event_after <= DETECT, (line_after, event_after)
 
 
-@pytest.mark.parametrize(("clock", "duration"), [("lockstep", 20), ("realtime", 6)])
+@pytest.mark.parametrize(("clock", "duration"), [
+    ("lockstep", 20), pytest.param("realtime", 6, marks=pytest.mark.slow)])
 def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
                                                                duration):
     """SIGKILL the world: every robot notices (status event `world`, not alive) within 1 s
@@ -326,6 +327,7 @@ def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
     assert max(exited.values()) <= 2 * DETECT, exited
 
 
+@pytest.mark.slow
 def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, free_port,
                                                                     tmp_path):
     """SIGKILL the recorder mid-run: `analyze` reads the file up to its last flushed chunk
@@ -986,12 +988,13 @@ def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
     assert "bogus" not in world.text(), world.text()
 
 
-@pytest.mark.parametrize("ahead", [
-    pytest.param(10**6, id="far"),
-    pytest.param(30, id="near"),
-])
-def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
-    sets = ["--set", "scenario.duration=20", *net_set(free_port)]
+FORGED_AHEAD = {1: 10**6, 2: 30}  # robot -> ticks ahead of the world's: far, near
+
+
+def test_forged_sense_from_the_future_is_rejected(processes, free_port):
+    """A sense from far (robot 1) or not so far (robot 2) ahead of the world is counted and
+    dropped, and the lockstep run completes."""
+    sets = ["--set", "scenario.duration=8", *net_set(free_port)]
     world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
@@ -999,15 +1002,17 @@ def test_forged_sense_from_the_future_is_rejected(processes, free_port, ahead):
         robots = {i: processes.start(zf("robot", FIG5, "--id", i, "--json", *sets),
                                      f"robot {i}") for i in IDS}
         _, truth = obs.wait_tick(20, STARTUP)
-        tick = truth.tick + ahead
-        forged = Sense(1, tick, tick * DT, pose_of(truth, 1), (), "lockstep", IDS)
-        obs.bus.put(f"zf/{FLEET}/robot/1/sense", forged.encode())
+        for rid, ahead in FORGED_AHEAD.items():
+            tick = truth.tick + ahead
+            forged = Sense(rid, tick, tick * DT, pose_of(truth, rid), (), "lockstep", IDS)
+            obs.bus.put(f"zf/{FLEET}/robot/{rid}/sense", forged.encode())
         obs.wait_tick(truth.tick + 60, 8.0)
         _, end = obs.wait_event("end", 60)
     assert end.detail["completed"] is True
     assert world.wait(30) == 0
-    assert robots[1].wait(30) == 0
-    assert robot_end(robots[1], 1)["rejected"].get("future_tick", 0) >= 1
+    for rid in FORGED_AHEAD:
+        assert robots[rid].wait(30) == 0
+        assert robot_end(robots[rid], rid)["rejected"].get("future_tick", 0) >= 1, rid
 
 
 def _log_with(tmp_path: Path, source: Path, extra: list[tuple[str, bytes]]) -> Path:
@@ -1055,10 +1060,10 @@ def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file
     """The recorder stores whatever reached it; `analyze` must skip what is malformed."""
     from zformation.cli import main
 
-    def analyze(path: Path) -> tuple[int, str, str]:
+    def analyze(path: Path, form: str = "json") -> tuple[int, str, str]:
         stdout, stderr = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-            code = main(["analyze", str(path), "--json"])
+            code = main(["analyze", str(path), *(["--json"] if form == "json" else [])])
         return code, stdout.getvalue(), stderr.getvalue()
 
     clean = analyze(batch_file)
@@ -1067,8 +1072,8 @@ def test_analyze_is_not_misled_by_malformed_messages_in_the_log(case, batch_file
     code, out, err = analyze(tampered)
     assert code == 0, err
     assert json.loads(out) == json.loads(clean[1])
-    text = subprocess.run(zf("analyze", tampered), capture_output=True, text=True, timeout=60)
-    assert text.returncode == 0, text.stderr
+    code, _, err = analyze(tampered, "text")
+    assert code == 0, err
 
 
 # == 3. bad configuration and arguments ====================================================

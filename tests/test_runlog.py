@@ -5,6 +5,8 @@ The file is read with the mcap package's standard reader, so the contract of DES
 of zformation's own reader.
 """
 
+import contextlib
+import io
 import json
 import math
 import os
@@ -19,6 +21,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from zformation.cli import main
 from zformation.config import load_config
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
@@ -32,6 +35,18 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
+    """`zformation ARGS` in this process (cli.main): an exception fails the test itself."""
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's errors
+            code = exc.code
+    return subprocess.CompletedProcess(args, code, stdout.getvalue(), stderr.getvalue())
+
+
+def run_entry_point(*args: str) -> subprocess.CompletedProcess:
+    """`python -m zformation ARGS`: what a user runs (once per command here)."""
     return subprocess.run([sys.executable, "-m", "zformation", *args], capture_output=True,
                           text=True, timeout=120)
 
@@ -180,7 +195,7 @@ def test_analyze_json_has_the_metrics(run_file):
 
 
 def test_analyze_text(run_file):
-    result = run_cli("analyze", str(run_file))
+    result = run_entry_point("analyze", str(run_file))
     assert result.returncode == 0, result.stderr
     assert "truncated" not in result.stdout
     assert "collisions" in result.stdout and result.stderr == ""
@@ -259,7 +274,7 @@ def test_analyze_missing_file(tmp_path):
 
 def test_plot_writes_a_png(run_file, tmp_path):
     figure = tmp_path / "fig.png"
-    result = run_cli("plot", str(run_file), "-o", str(figure))
+    result = run_entry_point("plot", str(run_file), "-o", str(figure))
     assert result.returncode == 0, result.stderr
     data = figure.read_bytes()
     assert data[:8] == PNG_SIGNATURE

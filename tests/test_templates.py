@@ -9,8 +9,6 @@ the end. Template convergence is therefore checked on the offset points; the cen
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -183,17 +181,18 @@ BAD_TEMPLATES = [
 
 @pytest.mark.parametrize(("c", "formation", "key"), [b[1:] for b in BAD_TEMPLATES],
                          ids=[b[0] for b in BAD_TEMPLATES])
-def test_bad_template_is_a_one_line_config_error_naming_the_key(tmp_path, c, formation, key):
+def test_bad_template_is_a_one_line_config_error_naming_the_key(zformation_main, tmp_path, c,
+                                                                formation, key):
+    """In this process (cli.main); test_config.py runs a bad config through the real entry
+    point."""
     path = tmp_path / "bad.toml"
     path.write_text(BASE.format(c=c, formation=formation), encoding="utf-8")
     out = tmp_path / "run.mcap"
-    result = subprocess.run([sys.executable, "-m", "zformation", "sim", str(path),
-                             "--out", str(out)], capture_output=True, text=True,
-                            cwd=tmp_path, timeout=60)
-    assert result.returncode == 2, result.stderr
-    assert "Traceback" not in result.stderr + result.stdout
-    lines = result.stderr.splitlines()
-    assert len(lines) == 1, result.stderr
+    code, stdout, stderr = zformation_main("sim", path, "--out", out)
+    assert code == 2, stderr
+    assert stdout == ""
+    lines = stderr.splitlines()
+    assert len(lines) == 1, stderr
     assert str(path) in lines[0]
     assert f" {key}: " in lines[0].split(str(path), 1)[1], lines[0]
     assert not out.exists()
