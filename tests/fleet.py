@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from zformation.config import load_config
 from zformation.net.messages import Event, MessageError
 from zformation.runlog import RunLog, read_run_log
+from zformation.sim.batch import run_batch
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 FIG5 = CONFIGS / "paper_fig5.toml"
@@ -57,11 +58,11 @@ def wait_listening(port: int, timeout: float) -> None:
 
 
 def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap") -> RunLog:
-    """The batch run (`zformation sim`) of paper_fig5 with `sets`, read back."""
+    """The batch run of paper_fig5 with `sets` (``["--set", "KEY=VALUE", ...]``), as
+    `zformation sim` runs it but in this process, read back."""
+    assert sets[::2] == ["--set"] * (len(sets) // 2) and len(sets) % 2 == 0, sets
     out = directory / name
-    done = subprocess.run(zf("sim", FIG5, "--out", out, *sets), capture_output=True, text=True,
-                          timeout=120, cwd=directory)
-    assert done.returncode == 0, done.stderr
+    run_batch(load_config(FIG5, sets[1::2]), out)
     return read_run_log(out)
 
 

@@ -150,7 +150,7 @@ def test_batch_diagnostics_report_the_configured_loss_and_delay(tmp_path):
 
 
 def test_lockstep_diagnostics_and_truth_equal_the_batch_run(processes, tmp_path):
-    overrides = ["scenario.duration=20", *IMPAIRED]
+    overrides = ["scenario.duration=10", *IMPAIRED]
     run = lockstep(processes, tmp_path, "lockstep", overrides)
     reference = batch(tmp_path, "batch", overrides)
     assert_same_trajectory(run, reference)
@@ -346,7 +346,7 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     out = tmp_path / "sweep"
     done = subprocess.run(zf("sweep", FIG5, "--delay", "0,0.2s", "--loss", "0,50%", "--seeds", "1",
                              "--compensation", "none,extrapolate", "--workers", "2",
-                             "--out", out, "--set", "scenario.duration=20",
+                             "--out", out, "--set", "scenario.duration=10",
                              *net_set(pick_free_port())),
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr

@@ -59,7 +59,7 @@ ROBOT_PORT = 7450
 PLACEMENT = {1: (0, 1), 2: (2, 3)}  # host index -> robot ids
 OVERRIDES = (f"scenario.duration={DURATION:g}", "network.world_listen=[]")
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]  # a deployment, like containers
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:

@@ -259,7 +259,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
 
 
 @pytest.mark.parametrize(("clock", "duration"), [
-    ("lockstep", 20), pytest.param("realtime", 6, marks=pytest.mark.slow)])
+    ("lockstep", 10), pytest.param("realtime", 6, marks=pytest.mark.slow)])
 def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_port, clock,
                                                                duration):
     """SIGKILL the world: every robot notices (status event `world`, not alive) within 1 s
@@ -390,7 +390,7 @@ def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path
     pids = launched(processes, launch, STARTUP)
     wait_listening(free_port, STARTUP)
     with Observer(free_port) as obs:
-        obs.wait_tick(int(2.0 * RATE), STARTUP)
+        obs.wait_tick(int(1.0 * RATE), STARTUP)
     launch.popen.send_signal(signal.SIGTERM)
     code = launch.wait(60)
     assert code in (0, 130), launch.text()

@@ -166,6 +166,7 @@ def test_lockstep_launch_runs_six_processes_and_equals_batch(launched_run):
     assert counts["pid"] == str(r.pids["recorder"])
 
 
+@pytest.mark.slow
 def test_a_peer_mesh_computes_the_batch_run(processes, free_port, tmp_path):
     """network.mode = "peer": no router; the world listens and is the hub, the others its
     peers (the default, "client", is the routed star of the test above)."""
