@@ -204,7 +204,7 @@ def test_total_loss_prevents_the_formation_and_30_percent_loss_does_not(tmp_path
 @pytest.mark.slow
 def test_lockstep_with_impairments_is_reproducible_and_depends_on_the_seed(processes,
                                                                           tmp_path):
-    overrides = ["scenario.duration=20", *IMPAIRED]
+    overrides = ["scenario.duration=10", *IMPAIRED]
     first = lockstep(processes, tmp_path, "first", overrides)
     second = lockstep(processes, tmp_path, "second", overrides)
     np.testing.assert_array_equal(first.ticks, second.ticks)

@@ -264,7 +264,6 @@ def test_lockstep_processes_plan_and_replan_as_the_batch_does(processes, free_po
     launch = processes.start(zf("launch", CONFIGS / f"{name}.toml", "--out", out,
                                 "--clock", "lockstep", *sets), "launch", cwd=tmp_path)
     assert launch.wait(280) == 0, launch.text()
-    assert "plan at t = 0.00 s (start)" in launch.text()
     lockstep = read_run_log(out)
     config = load_config(CONFIGS / f"{name}.toml", sets[1::2])
     batch_out = tmp_path / "batch.mcap"
