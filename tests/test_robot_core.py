@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from zformation.config import load_config
 from zformation.control.robot import NeighbourView, RobotController
 from zformation.net import cells, keys
-from zformation.net.messages import Command, Event, LinkReport, Sense, State
+from zformation.net.messages import Command, Event, Impair, LinkReport, Sense, State
 from zformation.nodes.robot_core import RESEND_AFTER, RobotCore
 
 CONFIG = load_config(FIG5)
@@ -209,9 +209,17 @@ def test_realtime_rejects_old_and_far_future_senses():
     assert "cmd" in leaves(core.on_sense(sense(0, 30, "realtime")))
 
 
+def recording_core(clock: FakeClock) -> tuple[RobotCore, list[tuple[str, dict]]]:
+    """A core whose status events (what `zformation robot --json` prints) are kept."""
+    events: list[tuple[str, dict]] = []
+    core = RobotCore(CONFIG, 0, clock, emit=lambda event, **fields: events.append((event,
+                                                                                   fields)))
+    return core, events
+
+
 def test_realtime_says_when_the_world_goes_silent_and_comes_back():
-    clock, lines = FakeClock(), []
-    core = RobotCore(CONFIG, 0, clock, log=lines.append)
+    clock = FakeClock()
+    core, events = recording_core(clock)
     core.on_world(True)
     core.on_sense(sense(0, 0, "realtime"))
     clock.now += CONFIG.runtime.world_timeout + 0.1
@@ -219,8 +227,24 @@ def test_realtime_says_when_the_world_goes_silent_and_comes_back():
     clock.now += 0.05
     core.on_sense(sense(0, 23, "realtime"))
     core.on_timer()
-    assert lines[1:] == [f"no sense from the world for {CONFIG.runtime.world_timeout:g} s",
-                         "senses from the world again"]
+    timeout = CONFIG.runtime.world_timeout
+    assert events[1:] == [("senses", {"silent": True, "timeout": timeout}),
+                          ("senses", {"silent": False, "timeout": timeout})]
+
+
+def test_world_and_link_changes_are_status_events():
+    core, events = recording_core(FakeClock())
+    core.on_world(True)
+    core.on_impair(Impair({"loss": "100%"}).encode())  # every link
+    core.on_impair(Impair({"delay": "50ms"}, [[1, 0], [2, 3]]).encode())  # 1 -> 0 is ours
+    core.on_impair(Impair({"delay": "50ms"}, [[2, 3]]).encode())  # not ours: no event
+    core.on_impair(Impair({"loss": 1.5}).encode())  # rejected: no event
+    core.on_world(False)
+    assert events == [("world", {"alive": True}),
+                      ("impair", {"links": None, "change": {"loss": "100%"}}),
+                      ("impair", {"links": [1], "change": {"delay": "50ms"}}),
+                      ("world", {"alive": False})]
+    assert core.rejected.to_dict() == {"bad_impair": 1}
 
 
 @pytest.mark.parametrize("clock_kind", ["lockstep", "realtime"])
