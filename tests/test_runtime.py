@@ -1,9 +1,10 @@
 """The distributed runtime (issue 3): world, robots and recorder as separate OS processes.
 
 Every test gives every process its own loopback port through `network.world_listen`,
-synchronises on the processes' output lines (with timeouts), and leaves no child behind:
+synchronises on the processes' status events (with timeouts), and leaves no child behind:
 the `processes` fixture (conftest.py) stops whatever a test started, and the launcher's
-children, whose pids the tests read from its stderr, are adopted for the same cleanup.
+children, whose pids the tests read from its status events, are adopted for the same
+cleanup.
 """
 
 from __future__ import annotations
