@@ -250,10 +250,10 @@ def processes():
         procs.cleanup()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def run(tmp_path_factory):
     """run(name, *overrides) -> (config, log, metrics) of configs/<name>.toml, each batch
-    run done once per test module."""
+    run done once per test session (the modules share them: treat them as read-only)."""
     configs = Path(__file__).resolve().parents[1] / "configs"
     cache: dict[tuple[str, ...], tuple] = {}
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config
 from zformation.control.sigma import phi_alpha, sigma_norm_of_distance
 from zformation.control.unicycle import offset_point
@@ -54,15 +53,8 @@ def passing_sides(log, centre: np.ndarray) -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    out = {}
-    for name in ("paper_fig5", "paper_fig4"):
-        config = load_config(CONFIGS / f"{name}.toml")
-        path = tmp_path_factory.mktemp(name) / "run.mcap"
-        run_batch(config, path)
-        log = read_run_log(path)
-        out[name] = (config, log, compute_metrics(log))
-    return out
+def runs(run):
+    return {name: run(name) for name in ("paper_fig5", "paper_fig4")}
 
 
 def test_fig5_offset_points_reach_the_square_equilibrium(runs):
