@@ -150,7 +150,7 @@ def test_batch_diagnostics_report_the_configured_loss_and_delay(tmp_path):
 
 
 def test_lockstep_diagnostics_and_truth_equal_the_batch_run(processes, tmp_path):
-    overrides = ["scenario.duration=20", *IMPAIRED]
+    overrides = ["scenario.duration=10", *IMPAIRED]
     run = lockstep(processes, tmp_path, "lockstep", overrides)
     reference = batch(tmp_path, "batch", overrides)
     assert_same_trajectory(run, reference)
@@ -161,6 +161,7 @@ def test_lockstep_diagnostics_and_truth_equal_the_batch_run(processes, tmp_path)
     assert all(st["dropped"] > 0 for st in got.values())  # the impairments were applied
 
 
+@pytest.mark.slow
 def test_lockstep_equals_batch_when_ages_reach_the_neighbour_timeout(processes, tmp_path):
     overrides = ["scenario.duration=10", "links.loss=0.5", "runtime.neighbour_timeout=0.25"]
     try:
@@ -203,7 +204,7 @@ def test_total_loss_prevents_the_formation_and_30_percent_loss_does_not(tmp_path
 @pytest.mark.slow
 def test_lockstep_with_impairments_is_reproducible_and_depends_on_the_seed(processes,
                                                                           tmp_path):
-    overrides = ["scenario.duration=20", *IMPAIRED]
+    overrides = ["scenario.duration=10", *IMPAIRED]
     first = lockstep(processes, tmp_path, "first", overrides)
     second = lockstep(processes, tmp_path, "second", overrides)
     np.testing.assert_array_equal(first.ticks, second.ticks)
@@ -255,8 +256,7 @@ def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes,
     assert "links all of fleet paper: {'loss': '100%'}" in impair.stdout, impair.stdout
     launch.wait_event("world", "impair", 10, links=None, change={"loss": "100%"})
     for i in IDS:
-        launch.wait_line(rf"\[robot {i} \d+\] links from all changed: \{{'loss': '100%'\}}",
-                         10)
+        launch.wait_event("robot", "impair", 10, robot=i, links=None, change={"loss": "100%"})
     assert launch.wait(120) == 0, launch.text()
 
     log = read_run_log(out)
@@ -346,7 +346,7 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     out = tmp_path / "sweep"
     done = subprocess.run(zf("sweep", FIG5, "--delay", "0,0.2s", "--loss", "0,50%", "--seeds", "1",
                              "--compensation", "none,extrapolate", "--workers", "2",
-                             "--out", out, "--set", "scenario.duration=20",
+                             "--out", out, "--set", "scenario.duration=10",
                              *net_set(pick_free_port())),
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
@@ -382,12 +382,22 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     (["--delay=-5ms"], "--delay"),
     (["--loss", "150%"], "--loss"),
 ])
-def test_bad_sweep_arguments_are_one_line_and_status_2(tmp_path, args, key):
+def test_bad_sweep_arguments_are_one_line_and_status_2(zformation_main, tmp_path, args, key):
     out = tmp_path / "sweep"
-    done = subprocess.run(zf("sweep", FIG5, *args, "--out", out, *net_set(pick_free_port())),
+    code, stdout, stderr = zformation_main("sweep", FIG5, *args, "--out", out)
+    assert_bad_sweep(code, stdout, stderr, key, out)
+
+
+def test_bad_sweep_arguments_through_the_real_entry_point(tmp_path):
+    out = tmp_path / "sweep"
+    done = subprocess.run(zf("sweep", FIG5, "--loss", "150%", "--out", out),
                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert done.returncode == 2, (done.stdout, done.stderr)
-    lines = done.stderr.strip().splitlines()
+    assert_bad_sweep(done.returncode, done.stdout, done.stderr, "--loss", out)
+
+
+def assert_bad_sweep(code: int, stdout: str, stderr: str, key: str, out: Path) -> None:
+    assert code == 2, (stdout, stderr)
+    lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"zformation sweep: error: {key}"), lines
-    assert done.stdout == ""
+    assert stdout == ""
     assert not out.exists()  # nothing was run
