@@ -589,8 +589,10 @@ def entry(kind, rid, other):
         return cat, encode(kind, b)
     if cat in ("past_tick", "future_tick"):
         def at(tick, build=BUILD[kind], past=cat == "past_tick"):
-            if past:
-                k = rng.randrange(0, max(1, tick - PAST))
+            # no tick is surely past before the world's PAST + 1st: tick 0 then would be a
+            # genuine message (right key, id, cell and CRC), which only the ACL can refuse
+            if past and tick > PAST:
+                k = rng.randrange(0, tick - PAST)
             else:
                 k = tick + FAR + rng.choice([0, 1, 10**6, 2**40, 2**62])
             return encode(kind, build(rid, k))
