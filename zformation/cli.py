@@ -261,14 +261,13 @@ def cmd_view(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.analysis.metrics import compute_metrics, format_summary
     from zformation.config import load_config
-    from zformation.net.zenoh_session import use_runtime_threads, zenoh_config
+    from zformation.net.zenoh_session import zenoh_config
     from zformation.nodes.common import stop_event
     from zformation.nodes.launch import Launcher
     from zformation.runlog import read_run_log
 
     config = load_config(args.config, args.overrides)
     zenoh_config(config.network, _net_options(args), "world")  # bad endpoints: before any child
-    use_runtime_threads(config.network.zenoh_threads)  # the router it starts too
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()

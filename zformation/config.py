@@ -139,7 +139,6 @@ class NetworkConfig:
     connect: tuple[str, ...] = ()
     world_listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     zenoh_config: str | None = None
-    zenoh_threads: str = "shared"
 
 
 @dataclass(frozen=True)
@@ -456,7 +455,6 @@ _NETWORK: dict[str, Parser] = {
     "connect": endpoints(listen=False),
     "world_listen": endpoints(listen=True),
     "zenoh_config": string(),
-    "zenoh_threads": string(("shared", "zenoh")),
 }
 
 _RUNTIME: dict[str, Parser] = {

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -23,8 +22,6 @@ from zformation.errors import ConfigError
 from zformation.net.endpoints import NetOptions, check_endpoint
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
-SHARED_RUNTIME = ("(rx: (handover: app), acc: (handover: app), tx: (handover: app), "
-                  "net: (handover: app))")
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 
@@ -68,17 +65,6 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return config
-
-
-def use_runtime_threads(kind: str) -> None:
-    """Zenoh runs five runtimes (rx, tx, acc, net, app), each its own thread pool.
-    "shared" (network.zenoh_threads) hands the work of the other four to the app pool, a
-    single thread: with more processes than cores, fewer threads waking per message cost
-    less CPU and latency (bench/bench_runtime.py). "zenoh" keeps Zenoh's pools. Takes
-    effect for sessions opened after it, in this process and the ones it starts; a
-    ZENOH_RUNTIME already set is left as it is."""
-    if kind == "shared":
-        os.environ.setdefault("ZENOH_RUNTIME", SHARED_RUNTIME)
 
 
 def listen_endpoints(config: zenoh.Config) -> list[str]:

@@ -16,7 +16,7 @@ from typing import Any
 
 from zformation.config import Config
 from zformation.net import keys
-from zformation.net.zenoh_session import Bus, NetOptions, use_runtime_threads, zenoh_config
+from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,6 @@ def sync_with_recorder(bus: Bus, fleet: str, role: str) -> None:
 def open_bus(config: Config, options: NetOptions, role: str) -> Bus:
     """The node's session; a client started before its router waits for it (saying so)
     up to runtime.join_timeout, as a peer would."""
-    use_runtime_threads(config.network.zenoh_threads)
     zconfig = zenoh_config(config.network, options, role)
     endpoints = ", ".join(json.loads(zconfig.get_json("connect/endpoints")))
     return Bus(zconfig, wait=config.runtime.join_timeout,
