@@ -150,6 +150,7 @@ def launch(n: int, clock: str, duration: float, python: str = sys.executable,
         sampler.start()
         started = time.monotonic()
         sent, last, at_start = 0, [], {}
+        # the human lines, not --json status events: the baseline's code has none
         for line in proc.stderr:  # lines of several processes may run together
             last = [*last[-4:], line.rstrip()]
             for m in re.finditer(r"started (\w+)[ \d]*: pid (\d+)", line):

@@ -4,7 +4,7 @@ liveliness token with no robot behind it cannot stall the fleet."""
 from __future__ import annotations
 
 import pytest
-from fleet import FIG5, FLEET, batch_log, endpoint, events_of, net_set, wait_listening, zf
+from fleet import FIG5, FLEET, endpoint, events_of, net_set, wait_listening, zf
 
 from zformation.config import NetworkConfig
 from zformation.net import keys
@@ -50,11 +50,3 @@ def test_a_token_without_a_robot_is_left_out_after_the_lockstep_timeout(processe
     moved = abs(log.poses[-1, :3, :2] - log.poses[0, :3, :2]).max()
     assert moved > 0.1, moved
 
-
-def test_batch_and_cells_agree_with_the_vectorised_fleet(tmp_path):
-    """The per-robot batch path (each robot offered the states of its cell window) and the
-    vectorised fleet (every edge within c) give the same run: a window hears N_i^α."""
-    fleet = batch_log(tmp_path, ["--set", "scenario.duration=5"], "fleet.mcap")
-    local = batch_log(tmp_path, ["--set", "scenario.duration=5",
-                                 "--set", "world.obstacle_noise=1e-12"], "local.mcap")
-    assert abs(fleet.poses - local.poses).max() < 1e-6

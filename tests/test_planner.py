@@ -161,7 +161,7 @@ def test_every_process_computes_the_same_first_plan():
 
 def test_shortest_path_keeps_clear_of_the_grown_obstacles_and_is_shortest_round_a_circle():
     circle = Circle((5.0, 0.0), 1.0)
-    points, ok, note = shortest_path(np.zeros(2), np.array([10.0, 0.0]), (circle,), 1.0, 0.3)
+    points, ok, note = shortest_path(np.zeros(2), np.array([10.0, 0.0]), (circle,), 1.0)
     assert ok and note == ""
     region = grown((circle,), 1.0).buffer(-1e-3)
     assert not shapely.intersects(region, shapely.linestrings(points))
@@ -174,7 +174,7 @@ def test_shortest_path_keeps_clear_of_the_grown_obstacles_and_is_shortest_round_
 
 def test_a_start_inside_the_grown_map_leaves_it_by_the_nearest_way_out():
     wall = Segment((2.0, -5.0), (2.0, 5.0))
-    points, ok, _ = shortest_path(np.array([1.5, 0.0]), np.array([-3.0, 0.0]), (wall,), 1.0, 0.3)
+    points, ok, _ = shortest_path(np.array([1.5, 0.0]), np.array([-3.0, 0.0]), (wall,), 1.0)
     assert ok
     assert points[1][0] == pytest.approx(2.0 - 1.0 / np.cos(np.pi / 16), abs=0.01)
     np.testing.assert_allclose(points[-1], [-3.0, 0.0])
@@ -182,7 +182,7 @@ def test_a_start_inside_the_grown_map_leaves_it_by_the_nearest_way_out():
 
 def test_a_goal_inside_the_grown_map_is_unreachable_with_a_reason():
     box = Polygon(((4.0, -1.0), (6.0, -1.0), (6.0, 1.0), (4.0, 1.0)))
-    points, ok, note = shortest_path(np.zeros(2), np.array([7.0, 0.0]), (box,), 1.5, 0.3)
+    points, ok, note = shortest_path(np.zeros(2), np.array([7.0, 0.0]), (box,), 1.5)
     assert not ok and "within 1.50 m" in note
     np.testing.assert_array_equal(points, [[0.0, 0.0]])
 
@@ -231,7 +231,7 @@ def test_unknown_obstacles_round_trip_through_the_logged_config():
                                     {"reachable": 1}, {"inflation": float("nan")}])
 def test_malformed_plan_message_is_rejected(change):
     good = PlanMessage(0.0, "start", ((0.0, 0.0), (1.0, 1.0)), True, "", 2.0, ())
-    obj = tomllib.loads("") | {"v": 1, "t": 0.0, "cause": "start", "points": [[0, 0], [1, 1]],
+    obj = {"v": 1, "t": 0.0, "cause": "start", "points": [[0, 0], [1, 1]],
                                "reachable": True, "note": "", "inflation": 2.0, "obstacles": []}
     assert PlanMessage.decode(pack(obj)) == good
     with pytest.raises(MessageError):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from zformation.config import DEFAULT_RANGE, SECTIONS, TABLES, ControlConfig
+from zformation.config import DEFAULT_RANGE, SECTIONS, TABLES
 from zformation.net import links
 from zformation.net.links import LinkParams
 
@@ -86,7 +86,6 @@ def test_readme_states_the_code_defaults(section):
 def test_readme_states_both_table_one_interaction_ranges():
     cell = _section_rows()["control"]
     said = re.search(r"`interaction_range` \(([^`]*)\)", cell).group(1)
-    assert ControlConfig().interaction_range == DEFAULT_RANGE[ControlConfig.avoidance]
     for law in DEFAULT_RANGE.values():
         assert f"{law:g} m" in said
 

@@ -84,8 +84,6 @@ def test_state_keys_carry_the_cell_and_parse_back():
     key = keys.state_key("f", 3, (-2, 7))
     assert key == "zf/f/robot/3/state/-2/7"
     assert keys.parse_robot_key(key) == (3, "state")
-    assert keys.parse_state_cell(key) == (-2, 7)
-    assert keys.parse_state_cell("zf/f/robot/3/cmd") is None
     assert keys.parse_alive("zf/f/alive/robot/12") == ("robot", 12)
     assert keys.parse_alive("zf/f/alive/world") == ("world", None)
     assert keys.parse_alive("zf/f/alive/robot/x") is None

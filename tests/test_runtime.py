@@ -375,10 +375,8 @@ def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, 
             except queue.Empty:
                 continue
         os.kill(robots[leaver].pid, signal.SIGTERM)
-    sent_at = time.monotonic()
 
-    world.wait_event("world", "left", 10, robot=leaver)
-    assert time.monotonic() - sent_at < 10
+    world.wait_event("world", "left", 10, robot=leaver)  # within 10 s, or it fails
     assert robots[leaver].wait(10) == 0, robots[leaver].text()
     assert world.wait(60) == 0, world.text()  # no deadlock waiting for robot 2's commands
     end = world.wait_event("world", "end", 1)

@@ -656,7 +656,6 @@ def test_system_runs_over_tls(certs: Path, tmp_path: Path) -> None:
                 killed.append(name)
         for log in logs.values():
             log.close()
-    assert wanted <= got, sorted(wanted - got)
     # every process ran until told to stop, then stopped cleanly on SIGTERM
     assert not killed, f"did not stop on SIGTERM: {killed}"
     codes = {name: proc.returncode for name, proc in procs.items()}

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import random
-import socket
 import struct
 import time
 from collections import defaultdict
@@ -21,6 +19,7 @@ import jsonschema
 import msgpack
 import numpy as np
 import pytest
+from conftest import pick_free_port
 from fleet import FIG5, FLEET, IDS, net_set, wait_listening, zf
 from mcap.reader import make_reader
 
@@ -70,21 +69,6 @@ def read_log(path: Path) -> tuple[dict[str, list], dict[str, list]]:
     return viewer, raw
 
 
-def free_tcp_port() -> int:
-    """A loopback port free right now for the WebSocket server, below the ephemeral range
-    as conftest's free_port (so that no outgoing connection takes it meanwhile)."""
-    rng = random.Random(time.monotonic_ns())
-    for _ in range(200):
-        port = rng.randrange(20000, 32000)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
-    raise RuntimeError("no free loopback port found")
-
-
 def fig5_with_obstacles(tmp_path: Path) -> Path:
     path = tmp_path / "fig5_obstacles.toml"
     path.write_text(FIG5.read_text() + EXTRA_OBSTACLES)
@@ -130,7 +114,7 @@ def scene_entities(viewer: dict, topic: str) -> dict[str, dict]:
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
-    """A 5 s batch run of Fig. 5 with a circle, a segment and a polygon, its config."""
+    """A 12 s batch run of Fig. 5 with a circle, a segment and a polygon, its config."""
     tmp = tmp_path_factory.mktemp("viewer")
     config = load_config(fig5_with_obstacles(tmp), ["scenario.duration=12"])
     out = tmp / "batch.mcap"
@@ -276,7 +260,7 @@ def test_launched_run_viewer_messages_validate_and_equal_the_batch(processes, fr
     sets = ["--set", "scenario.duration=3", *net_set(free_port)]
     config_path = fig5_with_obstacles(tmp_path)
     out = tmp_path / "launched.mcap"
-    ws_port = free_tcp_port()
+    ws_port = pick_free_port()
     launch = processes.start(zf("launch", config_path, "--out", out, "--view", ws_port,
                                 *sets), "launch", cwd=tmp_path)
     assert launch.wait(120) == 0, launch.text()
@@ -356,7 +340,7 @@ class FoxgloveClient:
 def test_view_serves_a_realtime_fleet_to_a_foxglove_client(processes, free_port, tmp_path):
     from websockets.sync.client import connect
 
-    ws_port = free_tcp_port()
+    ws_port = pick_free_port()
     sets = ["--set", "scenario.duration=8", *net_set(free_port)]
     view = processes.start(zf("view", FIG5, "--port", ws_port, *sets), "view")
     # the fleet (its router, which launch starts) is not there yet: waited for, saying so

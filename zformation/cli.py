@@ -327,7 +327,7 @@ def _losses(text: str) -> list[float]:
     """--loss as [links] loss reads it: fractions (0.1) or percentages ("10%")."""
     from zformation.net.units import parse_probability
 
-    return [parse_probability(item if _bare_number(item) is None else _bare_number(item),
+    return [parse_probability(item if (number := _bare_number(item)) is None else number,
                               "--loss") for item in _items(text, "--loss")]
 
 

@@ -10,16 +10,17 @@ One style for every section, with each default written once, in the dataclass:
 * a frozen dataclass whose field defaults *are* the defaults (no default: required);
 * a parser table ``{key: parser}`` with exactly the dataclass's fields, each parser a
   ``(value, dotted_key) -> value`` function that raises ``ConfigError(dotted_key, …)``
-  (``number``, ``integer``, ``string``, ``vector``, ``vectors``, ``endpoints`` below, or
+  (``number``, ``integer``, ``string``, ``vector``, ``vectors``, ``endpoints``, ``boolean``
+  below, or
   the unit parsers of ``net/units.py``);
 * ``parse_section(Cls, raw, "name", TABLE)`` builds ``Cls(**parsed)`` from the keys that
   are present, so absent keys take the dataclass defaults, as ``net/links.py`` does; the
   section's ``_name`` function then checks what involves several keys.
 
-To add a section ``[viewer]``: write ``ViewerConfig`` and ``_VIEWER``, return
-``parse_section(ViewerConfig, raw, "viewer", _VIEWER)`` from ``_viewer``, add it to
-``SECTIONS``, ``Config``, ``parse_config`` and ``Config.to_dict``, and give it a row in the
-README's table (the test fails until the row states the defaults).
+To add a section ``[name]`` (``[viewer]`` was added so): write ``NameConfig`` and
+``_NAME``, return ``parse_section(NameConfig, raw, "name", _NAME)`` from ``_name``, add it to
+``SECTIONS``, ``TABLES``, ``Config``, ``parse_config`` and ``Config.to_dict``, and give it a
+row in the README's table (the tests fail until the row states the defaults).
 """
 
 from __future__ import annotations
@@ -591,10 +592,7 @@ def _obstacles(raw: Any) -> tuple[tuple[Obstacle, ...], tuple[int, ...]]:
             raise ConfigError(name, f"must be a table, got {type(item).__name__}")
         if "type" not in item:
             raise ConfigError(f"{name}.type", "is required (circle, segment or polygon)")
-        known = item.get("known", True)
-        if not isinstance(known, bool):
-            raise ConfigError(f"{name}.known", f"must be true or false, got {_show(known)}")
-        if not known:
+        if not boolean(item.get("known", True), f"{name}.known"):
             unknown.append(k)
         kind = string(tuple(_OBSTACLES))(item["type"], f"{name}.type")
         cls, parsers = _OBSTACLES[kind]

@@ -9,7 +9,7 @@ planning algorithms." With ``[planner] kind = "path"`` the p_r of eq. (19) comes
   margin), through the config's goal and waypoints in order. A target the inflated map
   cuts off is reported unreachable and the path ends at the reachable graph node nearest
   to it. Geometry is shapely's (buffer, union, intersects); the search a Dijkstra of our own
-  (scipy's would add 30 MiB to every robot process).
+  (importing scipy's would add about 24 MiB to every robot process).
 * **Follow.** p_r is the point ``lookahead`` ahead, along the path, of the projection s of
   the barycentre p̄ of the offset points (pure pursuit). s only grows, is searched within
   two lookaheads of its last value, and stops at the current target until the next
@@ -74,7 +74,7 @@ def formation_radius(config: Config) -> float:
     offsets = offsets_for(config.formation, n)
     if offsets is not None:
         return float(np.max(np.linalg.norm(offsets - offsets.mean(axis=0), axis=1)))
-    return 0.0 if n < 2 else config.control.d / (2.0 * math.sin(math.pi / max(n, 2)))
+    return 0.0 if n < 2 else config.control.d / (2.0 * math.sin(math.pi / n))
 
 
 def inflation(config: Config) -> float:
@@ -118,7 +118,7 @@ def _vertices(region: Any) -> list[tuple[float, float]]:
 
 
 def shortest_path(start: np.ndarray, goal: np.ndarray, obstacles: tuple[Obstacle, ...],
-                  grow: float, robot_radius: float) -> tuple[np.ndarray, bool, str]:
+                  grow: float) -> tuple[np.ndarray, bool, str]:
     """Vertices of the shortest path start → goal clear of the obstacles grown by `grow`.
 
     A start inside the grown map (a fleet stopped near an obstacle) first leaves it by
@@ -197,14 +197,13 @@ def targets(config: Config) -> list[tuple[float, np.ndarray]]:
 
 
 def plan_route(start: np.ndarray, route: list[tuple[float, np.ndarray]],
-               obstacles: tuple[Obstacle, ...], grow: float, robot_radius: float, t: float,
-               cause: str) -> Plan:
+               obstacles: tuple[Obstacle, ...], grow: float, t: float, cause: str) -> Plan:
     """One path through every target of `route` in order, leg by leg."""
     points, target_s, notes = [np.asarray(start, float)], [], []
     reachable = True
     s = 0.0
     for _, goal in route:
-        leg, ok, note = shortest_path(points[-1], goal, obstacles, grow, robot_radius)
+        leg, ok, note = shortest_path(points[-1], goal, obstacles, grow)
         s += float(np.sum(np.linalg.norm(np.diff(leg, axis=0), axis=1)))
         points.extend(leg[1:])
         target_s.append(s)
@@ -221,7 +220,7 @@ def initial_plan(config: Config) -> Plan:
     poses = np.array([r.pose for r in config.robots], float)
     start = offset_point(poses, config.control.offset).mean(axis=0)
     return plan_route(start, targets(config), config.known_obstacles, inflation(config),
-                      config.world.robot_radius, 0.0, "start")
+                      0.0, "start")
 
 
 class Reference:
@@ -307,7 +306,7 @@ class Reference:
         ahead = [k for k, s_k in enumerate(self.plan.target_s) if s_k > self.s + PROGRESS]
         route = self.route[ahead[0]:] if ahead else self.route[-1:]
         plan = plan_route(bary, route, self.plan.obstacles + new, self.plan.inflation,
-                          self.config.world.robot_radius, t, "replan")
+                          t, "replan")
         self.route = route
         self._use(plan, t)
 

@@ -79,14 +79,3 @@ def parse_robot_key(key: str) -> tuple[int, str] | None:
             return None
         return int(parts[3]), parts[4]
     return None
-
-
-def parse_state_cell(key: str) -> Cell | None:
-    """The cell of a state key, else None."""
-    parts = key.split("/")
-    if len(parts) != 7 or parts[4] != "state":
-        return None
-    try:
-        return int(parts[5]), int(parts[6])
-    except ValueError:
-        return None

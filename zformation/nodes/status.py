@@ -5,9 +5,11 @@ A node started with ``--json`` also writes one JSON object per line on stdout fo
 thing another program may wait for or check, e.g.
 ``{"role": "world", "pid": 4242, "event": "joined", "robot": 3}``. Events and their fields:
 
-* world: ``joined`` / ``left`` (``robot``), ``impair`` (``links``, ``change``), ``start``
-  (``clock``, ``duration``, ``robots``), ``end`` (``completed``, ``t``, ``ticks``, ``sent``,
-  ``rejected``);
+* world (each with ``t`` and ``robot``, None for the fleet; the run log's events): ``joined``
+  / ``left``, ``impair`` (``links``, ``change``), ``unresponsive`` (``tick``, ``waited``:
+  lockstep, a member left out), ``watchdog`` (``silence``: real time, a robot stopped),
+  ``start`` (``clock``, ``robots``); and last ``end`` (``completed``, ``t``,
+  ``ticks``, ``sent``, ``rejected``);
 * robot (each with ``robot``, its id): ``world`` (``alive``: the world's token came or
   went), ``senses`` (``silent``, ``timeout``: real time, a world up but silent for
   ``runtime.world_timeout``, and back), ``impair`` (``links``: the senders whose links to

@@ -3,7 +3,7 @@
 Joins the fleet like the recorder (same network options), turns what it hears on
 zf/<fleet>/** into the viewer channels of the run log (zformation/viz/viewer.py: the same
 topics, schemas and messages) and serves them with the foxglove-sdk WebSocket server
-(``foxglove.websocket.v1``), so that Foxglove's "Open connection" to ws://HOST:PORT shows
+(subprotocol ``foxglove.sdk.v1``), so that Foxglove's "Open connection" to ws://HOST:PORT shows
 the fleet. Samples wait in a Zenoh ring: a slow viewer drops the oldest, it never holds
 the fleet back. The robots and the world are sent again every second for a client that
 connects late. A fleet that is not up yet is waited for; a new run (a world that comes

@@ -43,14 +43,9 @@ def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, theta: float = 0.0) -> 
 IDENTITY = pose()  # shared by every line: its points are in the entity's frame
 
 
-def frame_transform(ns: int, child: str, x: float, y: float, theta: float) -> dict:
-    """foxglove.FrameTransform world → child: the unicycle pose (x, y, θ) at z = 0."""
-    return {"timestamp": stamp(ns), "parent_frame_id": WORLD, "child_frame_id": child,
-            "translation": point(x, y), "rotation": yaw_quaternion(theta)}
-
-
 def frame_transforms(ns: int, children: list[str], poses: np.ndarray) -> list[dict]:
-    """``frame_transform`` of each (x, y, θ) row of `poses`, vectorised (one per robot per
+    """foxglove.FrameTransform world → child of each unicycle pose (x, y, θ) row of `poses`
+    (z = 0), vectorised (one per robot per
     tick is the largest part of a big fleet's viewer channels)."""
     at = stamp(ns)
     half = 0.5 * poses[:, 2]

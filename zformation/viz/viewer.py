@@ -123,8 +123,7 @@ class Viewer:
                                                for rid in config.ids}
         self.obstacles: tuple[Obstacle, ...] = config.obstacles
         self.drawn_ids: tuple[int, ...] | None = None
-        self.drawn_goal: tuple[float, float] | None = None
-        self.world_dirty = True
+        self.drawn_goal: tuple[float, float] | None = None  # None: the world not drawn yet
 
     # -- raw messages in --------------------------------------------------------------
 
@@ -163,16 +162,15 @@ class Viewer:
         if not ids:
             return out
         goal = tuple(self.config.control.goal_at(truth.t).tolist())
-        if self.world_dirty or goal != self.drawn_goal:
+        if goal != self.drawn_goal:
             out.append(self.world(log_time, goal))
         if truth.tick % self.tf_stride == 0:
             centre = xy[np.isfinite(xy[:, 0])].mean(axis=0)
-            transforms = fg.frame_transforms(log_time, [self.frames[i] for i in ids],
-                                             np.array([p for _, _, p in present]))
-            transforms.append(fg.frame_transform(log_time, FLEET_FRAME, float(centre[0]),
-                                                 float(centre[1]), 0.0))
+            poses = np.array([*(p for _, _, p in present), (centre[0], centre[1], 0.0)])
+            transforms = fg.frame_transforms(log_time, [*(self.frames[i] for i in ids),
+                                                        FLEET_FRAME], poses)
             out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": transforms})))
-            out += self._plots(truth, xy, np.array(goal), log_time)
+            out += self._plots(truth, xy, centre, np.array(goal), log_time)
         if truth.tick % self.scene_stride == 0:
             for (_, i, _), pt in zip(present, fg.points(xy[[c for c, _, _ in present]], 0.01),
                                      strict=True):
@@ -225,7 +223,6 @@ class Viewer:
 
     def world(self, log_time: int, goal: tuple[float, float] | None = None) -> Out:
         """Obstacles as the world has them, the goal of the moment and the waypoints."""
-        self.world_dirty = False
         goal = goal or self.drawn_goal or tuple(self.config.control.goal_at(0.0).tolist())
         self.drawn_goal = goal
         entities = [_obstacle(log_time, k, o) for k, o in enumerate(self.obstacles)]
@@ -258,17 +255,16 @@ class Viewer:
             for i in ids if len(self.trails[i]) >= 2])
         return Out("/viz/scene", SCENE, log_time, _json(fg.scene_update([graph, trails])))
 
-    def _plots(self, truth: Truth, xy: np.ndarray, goal: np.ndarray, log_time: int
-               ) -> list[Out]:
-        """d_ij of the judged pairs (as ``analyze`` computes them) and the formation."""
+    def _plots(self, truth: Truth, xy: np.ndarray, centre: np.ndarray, goal: np.ndarray,
+               log_time: int) -> list[Out]:
+        """d_ij of the judged pairs (as ``analyze`` computes them) and the formation
+        around the barycentre `centre` of the robots present."""
         head = {"timestamp": fg.stamp(log_time), "t": truth.t, "tick": truth.tick}
         d = np.linalg.norm(xy[self.pairs[:, 1]] - xy[self.pairs[:, 0]], axis=-1)
         distances = dict(head)
         distances.update({n: float(v) for n, v in zip(self.names, d, strict=True)
                           if np.isfinite(v)})
         formation = dict(head)
-        present = xy[np.isfinite(xy[:, 0])]
-        centre = present.mean(axis=0)
         formation.update(barycentre={"x": float(centre[0]), "y": float(centre[1])},
                          goal={"x": float(goal[0]), "y": float(goal[1])},
                          barycentre_error=float(np.linalg.norm(centre - goal)))
