@@ -1,4 +1,5 @@
-"""How a run is judged (SPEC §7), from the ground truth of a run log. Pure numpy.
+"""How a run is judged (SPEC §7), from the ground truth of a run log (or, in a log with no
+truth, from the poses the robots shared: ``RunLog.source``). Pure numpy.
 
 Fleets of up to ALL_PAIRS_LIMIT robots are judged on every pair; larger ones on the pairs
 the formation holds (template edges, or pairs closer than c at the end).
@@ -16,12 +17,13 @@ from zformation.config import Config, parse_config
 from zformation.control.geometry import ObstacleSet
 from zformation.net.messages import MessageError, is_counts
 from zformation.net.plan_message import PlanMessage
-from zformation.runlog import RunLog
+from zformation.runlog import STATES, TRUTH, RunLog
 from zformation.sim.collisions import close_pairs
 
 ALL_PAIRS_LIMIT = 16
 CONVERGENCE_BAND = 0.05
 GOAL_BAND = 0.3  # m: the barycentre "at the goal"
+NO_TRUTH_LINE = "poses from the robots' shared states: no truth in this log"
 
 
 @dataclass
@@ -42,6 +44,7 @@ class Metrics:
     plans: list[str] | None = None  # one line per zf/<fleet>/world/plan message
     links: dict[str, dict] | None = None  # "j->i": the last /links diagnostics of that link
     rejected: dict[str, dict[str, int]] | None = None  # process -> reason -> messages
+    poses_from: str = TRUTH  # "truth", or "states": the robots' shared poses (no truth)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,7 +132,8 @@ def compute_metrics(log: RunLog) -> Metrics:
         time_to_goal=time_to_goal(times, np.nanmean(xy, axis=1), config.control.final_goal),
         plans=plan_lines(log),
         links=link_diagnostics(log),
-        rejected=rejections(log))
+        rejected=rejections(log),
+        poses_from=log.source)
 
 
 def time_to_goal(times: np.ndarray, barycentre: np.ndarray, goal: np.ndarray) -> float | None:
@@ -235,6 +239,8 @@ def _valid_link_stats(stats: dict) -> bool:
 def format_summary(m: Metrics) -> str:
     """The human-readable summary `zformation analyze` prints."""
     lines = [f"robots {m.robots}, duration {m.duration:.2f} s"]
+    if m.poses_from == STATES:
+        lines.append(NO_TRUTH_LINE)
     if len(m.pairs) <= 16:
         lines.append("final inter-distances [m]: " + ", ".join(
             f"d{k.replace('-', '')}={v:.3f}" for k, v in m.final_distances.items()))

@@ -18,7 +18,7 @@ from matplotlib.patches import Polygon as PolygonPatch  # noqa: E402
 from zformation.analysis.metrics import judged_pairs, pair_distances, plan_messages  # noqa: E402
 from zformation.config import parse_config  # noqa: E402
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment  # noqa: E402
-from zformation.runlog import RunLog  # noqa: E402
+from zformation.runlog import TRUTH, RunLog  # noqa: E402
 
 MAX_CURVES = 12
 
@@ -46,7 +46,7 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
                  label="settle time")
     ax_d.set_xlabel("time [s]")
     ax_d.set_ylabel("inter-distance d_ij [m]")
-    ax_d.set_title("Inter-robot distances")
+    ax_d.set_title("Inter-robot distances" + ("" if log.source == TRUTH else " (shared states)"))
     ax_d.grid(alpha=0.3)
     ax_d.legend(fontsize=8, ncol=2)
 
@@ -76,7 +76,8 @@ def plot_run(log: RunLog, out: str | Path, title: str | None = None) -> Path:
     ax_xy.set_aspect("equal")
     ax_xy.set_xlabel("x [m]")
     ax_xy.set_ylabel("y [m]")
-    ax_xy.set_title("Trajectories of the robot centres")
+    ax_xy.set_title("Trajectories of the robot centres" + (
+        "" if log.source == TRUTH else "\n(as the robots shared them: no truth in this log)"))
     ax_xy.grid(alpha=0.3)
     ax_xy.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
