@@ -10,7 +10,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from zformation.config import Config
 from zformation.errors import ConfigError, RunLogError
@@ -35,6 +35,13 @@ def _net_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("peer", "client"), default=None, help="Zenoh mode")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="a Zenoh json5 config file; --connect/--listen/--mode override it")
+
+
+def _ros2_domain_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ros2-domain", type=int, default=None, metavar="N",
+                   help="also record the ROS 2 topics of domain N seen over rmw_zenoh "
+                        "(keys N/**), as cdr channels with ros2msg schemas (needs the "
+                        "'ros2' extra)")
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -83,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--out", required=True, help="RUN.mcap")
+    _ros2_domain_arg(p)
     p.add_argument("--json", action="store_true", help=JSON_HELP)
 
     p = sub.add_parser("launch", help="the main job: world, robots and recorder as processes")
@@ -97,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--view", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                    help="also serve the fleet live to Foxglove on ws://127.0.0.1:PORT "
                         "(default 8765)")
+    _ros2_domain_arg(p)
 
     p = sub.add_parser("view", help="serve a running fleet live to Foxglove (WebSocket)")
     _config_args(p)
@@ -234,15 +243,31 @@ def cmd_robot(args: argparse.Namespace) -> int:
         return RobotNode(config, args.id, bus, stop, args.expect_recorder).run()
 
 
+def _ros2_tap(domain_id: int | None) -> Any:  # Ros2Tap | None, loaded lazily
+    """The recorder's ROS 2 tap of `domain_id` (None: no tap), loaded only when asked for:
+    it needs rosbags, the optional 'ros2' extra."""
+    if domain_id is None:
+        return None
+    if domain_id < 0:
+        raise ConfigError("--ros2-domain", f"must be a ROS 2 domain id (>= 0), got {domain_id}")
+    try:
+        from zformation.ros2.tap import Ros2Tap
+    except ImportError as exc:
+        raise ConfigError("--ros2-domain", f"needs the 'ros2' extra ({exc.name} is missing): "
+                                           "pip install 'zformation[ros2]'") from None
+    return Ros2Tap(domain_id)
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from zformation.config import load_config
     from zformation.nodes.common import open_bus, stop_event
     from zformation.nodes.recorder import RecorderNode
 
     config = load_config(args.config, args.overrides)
+    ros2 = _ros2_tap(args.ros2_domain)
     stop = stop_event()
     with open_bus(config, _net_options(args), "recorder") as bus:
-        return RecorderNode(config, bus, Path(args.out), stop).run()
+        return RecorderNode(config, bus, Path(args.out), stop, ros2).run()
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -273,8 +298,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     started = time.monotonic()
     if args.view is not None and not 0 < args.view < 65536:
         raise ConfigError("--view", f"must be a TCP port (1..65535), got {args.view}")
+    _ros2_tap(args.ros2_domain)  # a bad domain or a missing extra: before any child
     code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
-                    stop, args.view).run()
+                    stop, args.view, ros2_domain=args.ros2_domain).run()
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1

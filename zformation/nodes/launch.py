@@ -61,9 +61,12 @@ def _endpoint_ready(endpoint: str, timeout: float) -> bool:
 
 class Launcher:
     def __init__(self, config: Config, config_args: list[str], options: NetOptions, out: Path,
-                 clock: str, stop: threading.Event, view_port: int | None = None):
+                 clock: str, stop: threading.Event, view_port: int | None = None,
+                 ros2_domain: int | None = None):
+        """`ros2_domain`: the recorder also records that ROS 2 domain (record --ros2-domain)."""
         self.config, self.config_args, self.options = config, config_args, options
         self.out, self.clock, self.stop, self.view_port = out, clock, stop, view_port
+        self.ros2_domain = ros2_domain
         self.children: list[Child] = []
         self.inbox = Inbox()
 
@@ -125,7 +128,9 @@ class Launcher:
         if not _endpoint_ready(endpoint, 15.0):
             say("launch", f"the world does not listen on {endpoint}")
             return 1
-        self.spawn("recorder", ["record", "--out", str(self.out)])
+        self.spawn("recorder", ["record", "--out", str(self.out),
+                                *(() if self.ros2_domain is None
+                                  else ("--ros2-domain", str(self.ros2_domain)))])
         if self.view_port is not None:
             self.spawn("view", ["view", "--port", str(self.view_port)])
         for rid in self.config.ids:

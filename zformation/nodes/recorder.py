@@ -9,6 +9,13 @@ about to leave queries zf/<fleet>/recorder/sync, and the recorder answers once i
 taken what came before the query. Received and written counts are printed and stored as
 metadata ``zformation.recorder``. Beside the raw channels it writes the viewer channels
 (zformation/viz/viewer.py) derived from the truth, obstacles, events and link reports.
+
+Given a ROS 2 tap (``Tap``: zformation/ros2/tap.py's ``Ros2Tap``, which cli.py builds only
+when asked, for this module imports no rosbags), it also records every sample on the tap's
+keys (``<domain>/**``: the rmw_zenoh data keys of the ROS 2 bodies) as the tap decides:
+typed cdr channels named by their ROS 2 topics. Those count in received and written like
+the rest, are drained before a sync query is answered, and the tap's rejections join the
+recorder's.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Protocol
 
 from zformation.config import Config
 from zformation.net import keys
@@ -49,9 +57,23 @@ END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, w
 # world and robots still have liveliness tokens (each leaves after its last message)
 
 
+class Tap(Protocol):
+    """Keys beyond the fleet's that the recorder records, and how (the ROS 2 tap)."""
+
+    key_expr: str  # what the recorder subscribes for the tap, e.g. "0/**"
+
+    def take(self, log: RunLogWriter, key: str, payload: bytes, log_time_ns: int
+             ) -> str | None:
+        """Write the sample as it came; returns why it is rejected (None: it is not)."""
+        ...
+
+
 class RecorderNode:
-    def __init__(self, config: Config, bus: Bus, out: Path, stop: threading.Event):
+    def __init__(self, config: Config, bus: Bus, out: Path, stop: threading.Event,
+                 ros2: Tap | None = None):
         self.config, self.bus, self.out, self.stop = config, bus, out, stop
+        self.ros2 = ros2
+        self.ros2_received = 0
         self.fleet = config.scenario.name
         self.inbox = Inbox()
         self.received = 0
@@ -62,10 +84,13 @@ class RecorderNode:
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
             feed = self.bus.subscribe_fifo(keys.fleet_prefix(self.fleet), FIFO_CAPACITY)
+            tapped = (self.bus.subscribe_fifo(self.ros2.key_expr, FIFO_CAPACITY)
+                      if self.ros2 is not None else None)
             self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
             syncs = self.bus.serve(keys.sync_key(self.fleet))
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
-            say("recorder", f"recording zf/{self.fleet}/** to {self.out}")
+            also = f" and {self.ros2.key_expr} (ROS 2)" if self.ros2 is not None else ""
+            say("recorder", f"recording zf/{self.fleet}/**{also} to {self.out}")
             status.emit("recorder", "recording", out=str(self.out))
             flush = Deadline(FLUSH_EVERY)
             end: Deadline | None = None
@@ -76,6 +101,11 @@ class RecorderNode:
                     self._take(log, key, payload)
                     if end is None and self._is_end(key, payload):
                         end = Deadline(END_GRACE)
+                if tapped is not None:
+                    ros2 = tapped.drain()
+                    for key, payload in ros2:
+                        self._take_ros2(log, key, payload)
+                    batch += ros2
                 syncs.acknowledge()  # what came before a node's query is in
                 item = self.inbox.get(0.0 if batch else IDLE_WAIT)
                 while item is not None:  # liveliness: who is still up
@@ -87,10 +117,15 @@ class RecorderNode:
                     flush = Deadline(FLUSH_EVERY)
             for key, payload in feed.drain():  # what came with the last tokens' going
                 self._take(log, key, payload)
+            for key, payload in tapped.drain() if tapped is not None else ():
+                self._take_ros2(log, key, payload)
+            counts = {"received": str(self.received), "written": str(log.written),
+                      "viewer": str(log.derived)}
+            if self.ros2 is not None:
+                counts["ros2"] = str(self.ros2_received)  # of received, on the tap's keys
             log.add_metadata("zformation.recorder", {
-                "received": str(self.received), "written": str(log.written),
-                "viewer": str(log.derived),
-                "rejected": json.dumps(self.rejected.to_dict()), "pid": str(os.getpid())})
+                **counts, "rejected": json.dumps(self.rejected.to_dict()),
+                "pid": str(os.getpid())})
             written = log.written
         status.emit("recorder", "end", received=self.received, written=written,
                     rejected=self.rejected.to_dict())
@@ -114,6 +149,15 @@ class RecorderNode:
             decode(payload)
         except MessageError as exc:
             self.rejected.add(exc.reason)
+
+    def _take_ros2(self, log: RunLogWriter, key: str, payload: bytes) -> None:
+        """A sample of the ROS 2 tap: written as the tap decides, its rejection counted."""
+        assert self.ros2 is not None
+        self.received += 1
+        self.ros2_received += 1
+        reason = self.ros2.take(log, key, payload, time.time_ns())
+        if reason is not None:
+            self.rejected.add(reason)
 
     def _is_end(self, key: str, payload: bytes) -> bool:
         if key != keys.world_key(self.fleet, "events"):
