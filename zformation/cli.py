@@ -70,6 +70,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="RUN.mcap")
     p.add_argument("-o", "--out", required=True, help="FIG.png")
 
+    p = sub.add_parser("export", help="a run log as a rosbag2 for ROS 2 tools (ros2 bag "
+                                      "play, rviz2); needs the 'ros2' extra")
+    p.add_argument("run", help="RUN.mcap")
+    p.add_argument("--rosbag2", required=True, metavar="DIR",
+                   help="the rosbag2 directory to write (new or empty): MCAP storage and "
+                        "metadata.yaml")
+
     p = sub.add_parser("world", help="the world process: truth, physics and sensing")
     _config_args(p)
     _net_args(p)
@@ -203,6 +210,23 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from zformation.runlog import read_run_log
 
     print(f"figure: {plot_run(read_run_log(args.run), args.out)}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from zformation.runlog import read_run_log
+
+    try:
+        from zformation.ros2.bag import check_target, export_rosbag2
+    except ImportError as exc:
+        raise ConfigError("--rosbag2", f"needs the 'ros2' extra ({exc.name} is missing): "
+                                       "pip install 'zformation[ros2]'") from None
+    out = Path(args.rosbag2)
+    check_target(out)  # before reading a long log
+    log = read_run_log(args.run, keep_cdr=True)
+    if log.truncated:
+        print(f"note: {args.run} is truncated (not finalised); exported what it holds")
+    print("\n".join(export_rosbag2(log, out).lines()))
     return 0
 
 
@@ -436,7 +460,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
             "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch, "view": cmd_view,
-            "router": cmd_router, "impair": cmd_impair,
+            "router": cmd_router, "impair": cmd_impair, "export": cmd_export,
             "sweep": cmd_sweep}
 
 

@@ -14,7 +14,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from zformation.net.messages import MessageError
 
@@ -228,3 +228,89 @@ def encode_clock(ns: int) -> bytes:
 
 def decode_clock(payload: bytes) -> int:
     return stamp_ns(decode(payload, CLOCK).clock)
+
+
+# -- visualization_msgs/MarkerArray: what rviz2 draws ------------------------------------------
+MARKER_KINDS = {"arrow": 0, "cube": 1, "sphere": 2, "cylinder": 3, "line_strip": 4,
+                "line_list": 5, "text": 9}
+MARKER_ACTIONS = {"add": 0, "delete": 2, "deleteall": 3}
+MARKER = "visualization_msgs/msg/Marker"
+
+
+@dataclass(frozen=True)
+class Marker:
+    """One visualization_msgs/Marker, in the plane: `pose` is x, y and heading in
+    `frame_id` at height `z`; `points` (x, y, z) for line strips and lists, with one colour
+    each in `colors` or none (then `color`); scale x is a line's width (REP/rviz2 usage)."""
+
+    ns: str
+    id: int
+    kind: str  # a key of MARKER_KINDS
+    frame_id: str = "map"
+    stamp_ns: int = 0
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    z: float = 0.0
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    points: tuple[tuple[float, float, float], ...] = ()
+    colors: tuple[tuple[float, float, float, float], ...] = ()
+    text: str = ""
+    frame_locked: bool = False
+    action: str = "add"  # a key of MARKER_ACTIONS
+
+
+def _color(rgba: tuple[float, float, float, float]) -> Any:
+    r, g, b, a = (float(v) for v in rgba)
+    return T["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a)
+
+
+def _marker(m: Marker) -> Any:
+    x, y, yaw = m.pose
+    empty = np.zeros(0, dtype=np.uint8)
+    return T[MARKER](
+        header=header(m.stamp_ns, m.frame_id), ns=m.ns, id=int(m.id),
+        type=MARKER_KINDS[m.kind], action=MARKER_ACTIONS[m.action],
+        pose=T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(m.z)),
+            orientation=_yaw_quaternion(yaw)),
+        scale=_vector3(*m.scale), color=_color(m.color),
+        lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0),  # 0: for good
+        frame_locked=m.frame_locked,
+        points=[T["geometry_msgs/msg/Point"](x=float(px), y=float(py), z=float(pz))
+                for px, py, pz in m.points],
+        colors=[_color(c) for c in m.colors], texture_resource="",
+        texture=T["sensor_msgs/msg/CompressedImage"](header=header(0, ""), format="",
+                                                     data=empty),
+        uv_coordinates=[], text=m.text, mesh_resource="",
+        mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=empty),
+        mesh_use_embedded_materials=False)
+
+
+def encode_markers(markers: list[Marker]) -> bytes:
+    """A visualization_msgs/MarkerArray of `markers`."""
+    return encode(T[MARKER_ARRAY](markers=[_marker(m) for m in markers]), MARKER_ARRAY)
+
+
+def decode_markers(payload: bytes) -> list[Marker]:
+    kinds = {v: k for k, v in MARKER_KINDS.items()}
+    actions = {v: k for k, v in MARKER_ACTIONS.items()}
+    out = []
+    for m in decode(payload, MARKER_ARRAY).markers:
+        p, q = m.pose.position, m.pose.orientation
+        out.append(Marker(
+            m.ns, m.id, kinds.get(m.type, str(m.type)), m.header.frame_id,
+            stamp_ns(m.header.stamp), (p.x, p.y, yaw_of(q)), p.z,
+            (m.scale.x, m.scale.y, m.scale.z), (m.color.r, m.color.g, m.color.b, m.color.a),
+            tuple((pt.x, pt.y, pt.z) for pt in m.points),
+            tuple((c.r, c.g, c.b, c.a) for c in m.colors), m.text, bool(m.frame_locked),
+            actions.get(m.action, str(m.action))))
+    return out
+
+
+def definition_hash(type_name: str, definition: str) -> str:
+    """The RIHS01 hash of `type_name` as `definition` (a ``ros2msg`` text with its
+    dependencies, as an MCAP schema record holds it) defines it, not as this typestore
+    does: the digest of a definition copied from a log."""
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg(definition, type_name))
+    return store.hash_rihs01(type_name)
