@@ -66,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("world", help="the world process: truth, physics and sensing")
     _config_args(p)
     _net_args(p)
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep (default) or realtime; ROS 2 bodies: realtime only")
     p.add_argument("--expect-recorder", action="store_true",
                    help="wait for a recorder before the first tick")
     p.add_argument("--json", action="store_true", help=JSON_HELP)
@@ -89,7 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--out", default=None, help="run log path (default runs/<name>-<time>.mcap)")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep (default) or realtime; ROS 2 bodies: realtime only")
+    p.add_argument("--no-world", action="store_true",
+                   help="no world process: router, robots and recorder only, for ROS 2 "
+                        "robots already on the network; ends after scenario.duration")
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
     p.add_argument("--json", action="store_true",
@@ -209,15 +214,47 @@ def _config_passthrough(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def run_clock(config: Config, asked: str | None) -> str:
+    """The clock of a run: as asked (lockstep by default); a fleet with ROS 2 bodies runs
+    in real time, and refuses lockstep (a real robot does not wait)."""
+    if not config.ros2_ids:
+        return asked or "lockstep"
+    if asked == "lockstep":
+        raise ConfigError("--clock", f"robots {list(config.ros2_ids)} have a ROS 2 body, "
+                                     f"which runs in real time only (a real robot does not "
+                                     f"wait): leave --clock out")
+    if len(config.ros2_ids) != len(config.ids):
+        raise ConfigError("body.kind", "a fleet mixing world and ros2 bodies cannot be run "
+                                       "by one world: give every robot the same kind")
+    return "realtime"
+
+
+def _ros2_extra(what: str) -> None:
+    """A clear line when the ROS 2 extra (rosbags) is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("rosbags") is None:
+        raise ConfigError("body.kind", f"{what} needs the ROS 2 extra: "
+                                       f"pip install 'zformation[ros2]'")
+
+
 def cmd_world(args: argparse.Namespace) -> int:
     from zformation.config import load_config
     from zformation.nodes.common import open_bus, stop_event
-    from zformation.nodes.world import WorldNode
 
     config = load_config(args.config, args.overrides)
+    clock = run_clock(config, args.clock)
     stop = stop_event()
+    if config.ros2_ids:
+        _ros2_extra("the ROS 2 stand-in world")
+        from zformation.nodes.ros2_sim import Ros2SimNode
+
+        with open_bus(config, _net_options(args), "world") as bus:
+            return Ros2SimNode(config, bus, stop, args.expect_recorder).run()
+    from zformation.nodes.world import WorldNode
+
     with open_bus(config, _net_options(args), "world") as bus:
-        return WorldNode(config, bus, args.clock, stop, args.expect_recorder).run()
+        return WorldNode(config, bus, clock, stop, args.expect_recorder).run()
 
 
 def cmd_robot(args: argparse.Namespace) -> int:
@@ -229,9 +266,15 @@ def cmd_robot(args: argparse.Namespace) -> int:
     if args.id not in config.ids:
         raise ConfigError("--id", f"robot {args.id} is not in the fleet {list(config.ids)}",
                           args.config)
+    body = None
+    if config.body_of(args.id).kind == "ros2":
+        _ros2_extra(f"robot {args.id}'s ROS 2 body")
+        from zformation.nodes.ros2_body import Ros2Body
+
+        body = Ros2Body(config, args.id)
     stop = stop_event()
     with open_bus(config, _net_options(args), "robot") as bus:
-        return RobotNode(config, args.id, bus, stop, args.expect_recorder).run()
+        return RobotNode(config, args.id, bus, stop, args.expect_recorder, body).run()
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -267,14 +310,20 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.runlog import read_run_log
 
     config = load_config(args.config, args.overrides)
+    clock = run_clock(config, args.clock)
+    if args.no_world and not config.ros2_ids:
+        raise ConfigError("--no-world", "needs robots with a ROS 2 body ([body] kind = "
+                                        "\"ros2\"): nothing else drives a world-bodied robot")
+    if config.ros2_ids:
+        _ros2_extra("a fleet with ROS 2 bodies")
     zenoh_config(config.network, _net_options(args), "world")  # bad endpoints: before any child
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()
     if args.view is not None and not 0 < args.view < 65536:
         raise ConfigError("--view", f"must be a TCP port (1..65535), got {args.view}")
-    code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
-                    stop, args.view).run()
+    code = Launcher(config, _config_passthrough(args), _net_options(args), out, clock,
+                    stop, args.view, world=not args.no_world).run()
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1
@@ -287,7 +336,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         status.emit("launch", "summary", out=str(out), code=code, figure=str(figure),
                     metrics=metrics.to_dict())
         return code
-    print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
+    print(f"wrote {out} ({clock} run in {time.monotonic() - started:.1f} s)")
     print(format_summary(metrics))
     print(f"figure: {figure}")
     print(foxglove_hint(config, out))

@@ -50,7 +50,7 @@ from zformation.net.endpoints import check_endpoint
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation", "viewer", "planner")
+            "runtime", "links", "formation", "viewer", "planner", "body")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -117,9 +117,40 @@ class WorldConfig:
 
 
 @dataclass(frozen=True)
+class BodyConfig:
+    """``[body]``: where a robot gets its sense and sends its command (issue 18).
+
+    "world": the world process simulates it. "ros2": a ROS 2 robot over rmw_zenoh, its
+    odometry in and its command out on its topics (names relative to `namespace` unless
+    they start with "/"; `{id}` in the namespace is the robot's id)."""
+
+    kind: str = "world"
+    namespace: str = "/robot{id}"
+    odom: str = "odom"  # nav_msgs/msg/Odometry
+    cmd_vel: str = "cmd_vel"  # geometry_msgs/msg/TwistStamped or Twist (cmd_type)
+    cmd_type: str = "TwistStamped"
+    scan: str = ""  # sensor_msgs/msg/LaserScan; empty: obstacles from the config's map
+    frame: str = "odom"  # "odom": odometry moves the configured pose; "map": shared frame
+    domain_id: int = 0
+    use_sim_time: bool = False  # stamps from the robot's /clock (Gazebo's use_sim_time)
+    tf: bool = True  # publish map -> <namespace>/base_link on /tf from the shared pose
+
+    def resolved(self, robot_id: int) -> BodyConfig:
+        """This body with `{id}` in its namespace replaced by the robot's id."""
+        return dataclasses.replace(self, namespace=self.namespace.replace("{id}", str(robot_id)))
+
+    @property
+    def base_frame(self) -> str:
+        """The robot's frame in /tf: <namespace without its leading "/">/base_link."""
+        prefix = self.namespace.strip("/")
+        return f"{prefix}/base_link" if prefix else "base_link"
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     id: int
     pose: tuple[float, float, float]
+    body: tuple[tuple[str, Any], ...] = ()  # [body] keys this robot overrides, in order
 
 
 @dataclass(frozen=True)
@@ -196,7 +227,18 @@ class Config:
     formation: FormationConfig = field(default_factory=FormationConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    body: BodyConfig = field(default_factory=BodyConfig)
     unknown_obstacles: tuple[int, ...] = ()  # indices of the obstacles with known = false
+
+    def body_of(self, robot_id: int) -> BodyConfig:
+        """Robot `robot_id`'s body: [body] with its [[robots]] overrides, namespace resolved."""
+        robot = next(r for r in self.robots if r.id == robot_id)
+        return dataclasses.replace(self.body, **dict(robot.body)).resolved(robot_id)
+
+    @property
+    def ros2_ids(self) -> tuple[int, ...]:
+        """The robots with a ROS 2 body."""
+        return tuple(rid for rid in self.ids if self.body_of(rid).kind == "ros2")
 
     @property
     def known_obstacles(self) -> tuple[Obstacle, ...]:
@@ -232,7 +274,7 @@ class Config:
             "scenario": asdict(self.scenario),
             "control": _drop_none(asdict(self.control)),
             "world": asdict(self.world),
-            "robots": [{"id": r.id, "pose": list(r.pose)} for r in self.robots],
+            "robots": [{"id": r.id, "pose": list(r.pose), **dict(r.body)} for r in self.robots],
             "obstacles": [o.to_dict() | ({"known": False} if k in self.unknown_obstacles else {})
                           for k, o in enumerate(self.obstacles)],
             "network": _drop_none(asdict(self.network)),
@@ -244,6 +286,8 @@ class Config:
             out["formation"] = _drop_none(asdict(self.formation))
         if self.planner.kind != "none":
             out["planner"] = _drop_none(asdict(self.planner))
+        if self.body != BodyConfig() or any(r.body for r in self.robots):
+            out["body"] = asdict(self.body)
         return json.loads(json.dumps(out))
 
     def to_json(self) -> str:
@@ -360,6 +404,12 @@ def endpoints(listen: bool) -> Parser:
     return parse
 
 
+def boolean(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(key, f"must be true or false, got {_show(value)}")
+    return value
+
+
 def _required(cls: type, name: str) -> bool:
     f = next(f for f in dataclasses.fields(cls) if f.name == name)
     return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
@@ -436,6 +486,40 @@ _WORLD: dict[str, Parser] = {
 
 _ROBOT: dict[str, Parser] = {"id": integer(0), "pose": vector(3)}
 
+
+def ros_name(absolute: bool = False, empty: bool = False) -> Parser:
+    """A ROS 2 name (REP 144: letters, digits, "_" and "/" separators; no "//", no trailing
+    "/"; a token does not start with a digit); `absolute`: it starts with "/"."""
+    def parse(value: Any, key: str) -> str:
+        name = string()(value, key)
+        if empty and name == "":
+            return name
+        body = name[1:] if name.startswith("/") else name
+        tokens = body.replace("{id}", "0").split("/")
+        ok = (name == "/" and absolute) or (
+            all(t and (t[0].isalpha() or t[0] == "_") and all(c.isalnum() or c == "_" for c in t)
+                for t in tokens) and name.isascii())
+        if not ok or (absolute and not name.startswith("/")):
+            kind = "an absolute ROS 2 name such as /robot{id}" if absolute else \
+                "a ROS 2 topic name such as odom or /robot1/odom"
+            raise ConfigError(key, f"must be {kind}, got {name!r}")
+        return name
+    return parse
+
+
+_BODY: dict[str, Parser] = {
+    "kind": string(("world", "ros2")),
+    "namespace": ros_name(absolute=True),
+    "odom": ros_name(),
+    "cmd_vel": ros_name(),
+    "cmd_type": string(("TwistStamped", "Twist")),
+    "scan": ros_name(empty=True),
+    "frame": string(("odom", "map")),
+    "domain_id": integer(0),
+    "use_sim_time": boolean,
+    "tf": boolean,
+}
+
 _FLEET: dict[str, Parser] = {
     "count": integer(1),
     "layout": string(("grid", "random")),
@@ -470,12 +554,6 @@ _RUNTIME: dict[str, Parser] = {
     "cell_margin": NON_NEGATIVE,
     "lockstep_timeout": POSITIVE,
 }
-
-def boolean(value: Any, key: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(key, f"must be true or false, got {_show(value)}")
-    return value
-
 
 _VIEWER: dict[str, Parser] = {
     "enabled": boolean,
@@ -513,6 +591,7 @@ TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
     "formation": (FormationConfig, _FORMATION),
     "viewer": (ViewerConfig, _VIEWER),
     "planner": (PlannerConfig, _PLANNER),
+    "body": (BodyConfig, _BODY),
 }
 
 
@@ -542,12 +621,30 @@ def _world(raw: Any, control_rate: float) -> WorldConfig:
     return w
 
 
+def _body(raw: Any, name: str = "body") -> BodyConfig:
+    body = parse_section(BodyConfig, raw, name, _BODY)
+    if body.domain_id > 232:
+        raise ConfigError(f"{name}.domain_id", f"must be a ROS 2 domain id, 0 to 232, got "
+                                               f"{body.domain_id}")
+    return body
+
+
 def _robots(raw: Any) -> tuple[RobotConfig, ...]:
+    """[[robots]]: id, pose and any [body] key this robot has of its own."""
     if not isinstance(raw, list):
         raise ConfigError("robots", "must be an array of tables ([[robots]])")
     robots: list[RobotConfig] = []
     for k, item in enumerate(raw):
-        robot = parse_section(RobotConfig, item, f"robots[{k}]", _ROBOT)
+        name = f"robots[{k}]"
+        if not isinstance(item, dict):
+            raise ConfigError(name, f"must be a table, got {type(item).__name__}")
+        own = {key: v for key, v in item.items() if key in _BODY}
+        robot = parse_section(RobotConfig, {key: v for key, v in item.items() if key not in own},
+                              name, _ROBOT)
+        if own:
+            parsed = _body(own, name)
+            robot = dataclasses.replace(robot, body=tuple(
+                (key, getattr(parsed, key)) for key in _BODY if key in own))
         if any(r.id == robot.id for r in robots):
             raise ConfigError(f"robots[{k}].id", f"duplicate robot id {robot.id}")
         robots.append(robot)
@@ -641,6 +738,7 @@ def parse_config(raw: dict) -> Config:
     if not robots:
         raise ConfigError("robots", "the fleet is empty: list [[robots]] or set [fleet] count")
     formation = _formation(raw["formation"]) if "formation" in raw else FormationConfig()
+    body = _body(raw.get("body", {}))
     obstacles, unknown_obstacles = _obstacles(raw.get("obstacles", []))
     config = Config(
         scenario=scenario, control=control, world=world, robots=robots,
@@ -649,8 +747,9 @@ def parse_config(raw: dict) -> Config:
         network=parse_section(NetworkConfig, raw.get("network", {}), "network", _NETWORK),
         runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
-        formation=formation,
+        formation=formation, body=body,
         viewer=_viewer(raw.get("viewer", {}), control.rate))
+    _distinct_namespaces(config)
     cell = config.runtime.cell_side(control.interaction_range)
     if cell < control.interaction_range:
         raise ConfigError("runtime.cell_size", f"must be at least control.interaction_range "
@@ -658,6 +757,18 @@ def parse_config(raw: dict) -> Config:
     if formation.is_template:
         validate_template(formation, config.ids, world.robot_radius, control.interaction_range)
     return config
+
+
+def _distinct_namespaces(config: Config) -> None:
+    """Two ROS 2 bodies in one namespace of one domain would share their topics."""
+    seen: dict[tuple[int, str], int] = {}
+    for rid in config.ros2_ids:
+        body = config.body_of(rid)
+        other = seen.setdefault((body.domain_id, body.namespace), rid)
+        if other != rid:
+            raise ConfigError("body.namespace", f"robots {other} and {rid} are both in "
+                                                f"{body.namespace} (domain {body.domain_id}): "
+                                                f"every ROS 2 body needs its own namespace")
 
 
 def apply_overrides(raw: dict, assignments: list[str] | tuple[str, ...]) -> dict:

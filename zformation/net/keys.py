@@ -67,6 +67,12 @@ def sync_key(fleet: str) -> str:
     return f"zf/{fleet}/recorder/sync"
 
 
+def run_key(fleet: str, leaf: str) -> str:
+    """zf/<fleet>/run/<leaf>: the run's start ("start"), served to robots with a ROS 2
+    body, which have no world to pace them."""
+    return f"zf/{fleet}/run/{leaf}"
+
+
 def fleet_prefix(fleet: str) -> str:
     return f"zf/{fleet}/**"
 

@@ -292,6 +292,26 @@ class Event:
 
 
 @dataclass(frozen=True)
+class RunStart:
+    """The run's authority → robots with a ROS 2 body: tick k of the run falls at wall time
+    t0 + k / control.rate (s since the epoch), until t0 + duration."""
+
+    t0: float
+    duration: float
+
+    def encode(self) -> bytes:
+        return pack({"v": VERSION, "t0": self.t0, "duration": self.duration})
+
+    @classmethod
+    def decode(cls, data: bytes) -> RunStart:
+        o = unpack(data)
+        run = cls(_number(o, "t0"), _number(o, "duration"))
+        if run.t0 <= 0.0 or run.duration <= 0.0:
+            raise MessageError("bad_field", "t0/duration")
+        return run
+
+
+@dataclass(frozen=True)
 class LinkReport:
     """Robot i → log, about once a second: cumulative diagnostics of its links j → i, the
     messages it rejected so far, by reason, and how many states reached it in all (from

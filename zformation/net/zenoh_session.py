@@ -110,13 +110,14 @@ class Requests:
     def __init__(self, queryable: zenoh.Queryable):
         self.queryable = queryable
 
-    def acknowledge(self) -> int:
-        """Answer every query waiting with an empty reply; returns how many there were."""
+    def acknowledge(self, payload: bytes = b"") -> int:
+        """Answer every query waiting with `payload` (empty: a mere acknowledgement);
+        returns how many there were."""
         n = 0
         query = self.queryable.try_recv()
         while query is not None:
             with query:  # leaving it sends the final reply
-                query.reply(query.key_expr, b"")
+                query.reply(query.key_expr, payload)
             n += 1
             query = self.queryable.try_recv()
         return n
@@ -164,10 +165,15 @@ class Bus:
             self._publishers[key] = pub
         return pub
 
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish on `key`."""
-        self.publisher(key).put(payload)
+    def put(self, key: str, payload: bytes, attachment: bytes | None = None) -> None:
+        """Publish on `key` (with an attachment: ROS 2's, over rmw_zenoh)."""
+        self.publisher(key).put(payload, attachment=attachment)
         self.sent += 1
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id, as rmw_zenoh writes it in liveliness tokens."""
+        return str(self._session.zid())
 
     def subscribe(self, key_expr: str, sink: Sink) -> object:
         """Call sink(key, payload) for every sample on `key_expr` (on a Zenoh thread).
@@ -205,6 +211,11 @@ class Bus:
         travels each link behind what this session published before it."""
         replies = self._session.get(key, timeout=timeout)
         return any(reply.ok is not None for reply in replies)
+
+    def fetch(self, key: str, timeout: float) -> list[bytes]:
+        """Query `key`: the payloads of the replies that came within `timeout` s."""
+        return [reply.ok.payload.to_bytes() for reply in self._session.get(key, timeout=timeout)
+                if reply.ok is not None]
 
     def undeclare(self, handle: Pending | zenoh.Subscriber) -> None:
         """Undeclare a subscriber returned by `subscribe`, `subscribe_ring` or `subscribe_fifo`."""

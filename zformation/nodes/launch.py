@@ -25,10 +25,11 @@ from tqdm import tqdm
 
 from zformation.config import Config
 from zformation.net import keys
-from zformation.net.messages import MessageError, Truth
-from zformation.net.zenoh_session import NetOptions
+from zformation.net.messages import Event, MessageError, Truth
+from zformation.net.zenoh_session import Bus, NetOptions
 from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, open_bus, say
+from zformation.nodes.run_authority import RunAuthority
 
 STOP_TIMEOUT = 10.0  # s for a process to exit on its own before it is sent SIGTERM
 RECORDER_TIMEOUT = 30.0  # s for the recorder, last, to write what is still queued for it
@@ -61,9 +62,13 @@ def _endpoint_ready(endpoint: str, timeout: float) -> bool:
 
 class Launcher:
     def __init__(self, config: Config, config_args: list[str], options: NetOptions, out: Path,
-                 clock: str, stop: threading.Event, view_port: int | None = None):
+                 clock: str, stop: threading.Event, view_port: int | None = None,
+                 world: bool = True):
+        """`world` False (``--no-world``, ROS 2 bodies only): no world process; the
+        launcher is the run's authority and ends the run after scenario.duration."""
         self.config, self.config_args, self.options = config, config_args, options
         self.out, self.clock, self.stop, self.view_port = out, clock, stop, view_port
+        self.world = world
         self.children: list[Child] = []
         self.inbox = Inbox()
 
@@ -121,8 +126,8 @@ class Launcher:
         else:
             for e in self.options.listen:
                 world_args += ["--listen", e]
-        world = self.spawn("world", world_args)
-        if not _endpoint_ready(endpoint, 15.0):
+        world = self.spawn("world", world_args) if self.world else None
+        if world is not None and not _endpoint_ready(endpoint, 15.0):
             say("launch", f"the world does not listen on {endpoint}")
             return 1
         self.spawn("recorder", ["record", "--out", str(self.out)])
@@ -135,7 +140,47 @@ class Launcher:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
             bus.watch_liveliness(f"zf/{fleet}/alive/robot/*", self.inbox.liveliness)
+            if world is None:
+                return self.conduct(bus)
             return self.supervise(world)
+
+    def conduct(self, bus: Bus) -> int:
+        """No world: be the run's authority. Once the robots and the recorder are up (or
+        join_timeout has passed), fix the run's start and serve it, follow the run by the
+        wall clock, then publish the "end" event the robots and the recorder end on."""
+        fleet, config = self.config.scenario.name, self.config
+        authority = RunAuthority(config, bus)
+        bus.watch_liveliness(f"zf/{fleet}/alive/recorder", self.inbox.liveliness)
+        bus.publisher(keys.world_key(fleet, "events"))
+        alive: set[str] = set()
+        joined = Deadline(config.runtime.join_timeout)
+        want = {keys.alive_key(fleet, "robot", rid) for rid in config.ids}
+        want.add(keys.alive_key(fleet, "recorder"))
+        while not self.stop.is_set() and not joined.passed() and not want <= alive:
+            item = self.inbox.get(0.1)
+            if item is not None and item.alive is not None:
+                (alive.add if item.alive else alive.discard)(item.key)
+        if self.stop.is_set():
+            return 130
+        run = authority.begin()
+        robots = sorted(rid for rid in config.ids if keys.alive_key(fleet, "robot", rid) in alive)
+        say("launch", f"no world: the run of {config.scenario.duration:g} s starts with robots "
+                      f"{robots}")
+        events = keys.world_key(fleet, "events")
+        bus.put(events, Event(0.0, "start", None, {"clock": "realtime", "robots": robots,
+                                                   "t0": run.t0, "body": "ros2"}).encode())
+        end = run.t0 + run.duration
+        report = Deadline(0.0)
+        while not self.stop.is_set() and time.time() < end:
+            authority.answer()
+            self.inbox.get(0.1)
+            if report.passed():
+                say("launch", f"t = {max(0.0, time.time() - run.t0):6.2f} / "
+                              f"{run.duration:g} s")
+                report = Deadline(5.0)
+        t = max(0.0, min(time.time() - run.t0, run.duration))
+        bus.put(events, Event(t, "end", None, {"completed": not self.stop.is_set()}).encode())
+        return 130 if self.stop.is_set() else 0
 
     def supervise(self, world: Child) -> int:
         """Follow the run (a progress bar on a terminal, else a line every 5 s) until the

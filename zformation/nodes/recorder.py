@@ -27,6 +27,7 @@ from zformation.net.messages import (
     Impair,
     LinkReport,
     MessageError,
+    RunStart,
     Sense,
     State,
     Truth,
@@ -44,7 +45,8 @@ FIFO_CAPACITY = 1 << 16  # messages waiting inside Zenoh; beyond, their publishe
 IDLE_WAIT = 0.002  # s between two drains that found nothing
 DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
             "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
-            "obstacles": decode_obstacles, "impair": Impair.decode, "plan": PlanMessage.decode}
+            "obstacles": decode_obstacles, "impair": Impair.decode, "plan": PlanMessage.decode,
+            "start": RunStart.decode}
 END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, while the
 # world and robots still have liveliness tokens (each leaves after its last message)
 

@@ -9,9 +9,10 @@ rings inside Zenoh and only the latest of each is read, at a sense.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 from zformation.config import Config
 from zformation.net import keys
@@ -77,9 +78,80 @@ def sender(key: str) -> int | None:
     return None if parsed is None else parsed[0]
 
 
+class Body(Protocol):
+    """Where the robot's senses come from and its commands go: the world process
+    (``WorldBody``) or a ROS 2 robot (``zformation.nodes.ros2_body``). The world-bound
+    rules are the body's: when the robot may command, when its sense is stale."""
+
+    def attach(self, node: RobotNode) -> None:
+        """Declare the body's subscriptions and publishers on the node's bus."""
+
+    def on_world(self, alive: bool) -> None:
+        """The world's liveliness token came or went."""
+
+    def select(self, batch: list[Item]) -> list[Item]:
+        """The items of a batch to handle (a body may drop stale senses)."""
+
+    def command(self, out: Out) -> None:
+        """Send a command the core returned."""
+
+    def next_timer(self) -> float:
+        """The monotonic time of the body's next timer (inf: none)."""
+
+    def timer(self) -> list[Out]:
+        """The body's timer work (a ROS 2 body's tick); what the core returned."""
+
+    def halt(self) -> None:
+        """The node is leaving (its end, a signal or an error): stop the robot."""
+
+
+class WorldBody:
+    """The world process simulates this robot: its sense comes on zf/<fleet>/robot/<id>/
+    sense, its command goes to zf/<fleet>/robot/<id>/cmd, and it commands only while the
+    world's token is up."""
+
+    def attach(self, node: RobotNode) -> None:
+        self.node, self.core = node, node.core
+        self.cmd_key = keys.robot_key(node.fleet, node.id, "cmd")
+        node.bus.subscribe(keys.robot_key(node.fleet, node.id, "sense"),
+                           node.inbox.sink(self._on_sense))
+        node.bus.publisher(self.cmd_key)
+
+    def on_world(self, alive: bool) -> None:
+        self.core.on_world(alive)
+
+    def select(self, batch: list[Item]) -> list[Item]:
+        """Real time: a robot that fell behind acts on its newest sense only, instead of
+        working through a backlog of periods already gone."""
+        if not self.core.realtime:
+            return batch
+        senses = [k for k, item in enumerate(batch) if item.handler == self._on_sense]
+        self.core.stale_senses += max(0, len(senses) - 1)
+        stale = set(senses[:-1])
+        return [item for k, item in enumerate(batch) if k not in stale]
+
+    def command(self, out: Out) -> None:
+        self.node.bus.put(self.cmd_key, out.payload)
+
+    def next_timer(self) -> float:
+        return math.inf
+
+    def timer(self) -> list[Out]:
+        return []
+
+    def halt(self) -> None:
+        pass  # the world's watchdog stops a robot whose commands stop
+
+    def _on_sense(self, item: Item) -> list[Out]:
+        feed = self.node.feed
+        if feed.ring:
+            self.core.on_states(feed.latest())
+        return self.core.on_sense(item.payload)
+
+
 class RobotNode:
     def __init__(self, config: Config, robot_id: int, bus: Bus, stop: threading.Event,
-                 expect_recorder: bool = False):
+                 expect_recorder: bool = False, body: Body | None = None):
         self.config, self.id, self.bus, self.stop = config, robot_id, bus, stop
         self.expect_recorder = expect_recorder
         self.fleet = config.scenario.name
@@ -87,25 +159,24 @@ class RobotNode:
         self.core = RobotCore(config, robot_id, log=lambda line: say(self.role, line),
                               emit=lambda event, **fields: status.emit(
                                   "robot", event, robot=robot_id, **fields))
+        self.body: Body = body or WorldBody()
         self.inbox = Inbox()
         self.joined = False  # our liveliness token declared
         self.recorder_alive = False
         self.feed = CellFeed(bus, self.fleet, self.inbox, self.core.on_state,
                              RING_PER_ROBOT * len(config.robots))
-        self.keys = {leaf: keys.robot_key(self.fleet, robot_id, leaf)
-                     for leaf in ("cmd", "links")}
+        self.links_key = keys.robot_key(self.fleet, robot_id, "links")
 
     def start(self) -> None:
         f, sink = self.fleet, self.inbox.sink
-        self.bus.subscribe(keys.robot_key(f, self.id, "sense"), sink(self._on_sense))
+        self.body.attach(self)
         self.bus.subscribe(keys.world_key(f, "events"),
                            sink(lambda item: self.core.on_event(item.payload)))
         self.bus.subscribe(keys.control_key(f, "impair"),
                            sink(lambda item: self.core.on_impair(item.payload)))
         self.bus.watch_liveliness(keys.all_alive(f), self.inbox.liveliness_sink(self._on_token))
         self.feed.sync(self.core.cells, self.core.coalesce)
-        for leaf in ("cmd", "links"):
-            self.bus.publisher(self.keys[leaf])
+        self.bus.publisher(self.links_key)
         for cell in self.core.cells:
             self.bus.publisher(keys.state_key(f, self.id, cell))
         if not self.expect_recorder:
@@ -119,23 +190,15 @@ class RobotNode:
         self.joined = True
 
     def run(self) -> int:
-        self.start()
-        say(self.role, "up, waiting for the world")
-        core = self.core
-        while not self.stop.is_set() and not core.done:
-            wait = min(core.next_timer() - core.clock.monotonic(), MAX_WAIT)
-            item = self.inbox.get(wait)
-            batch: list[Item] = []
-            while item is not None:  # all that has come, then the timers
-                batch.append(item)
-                item = self.inbox.get_nowait()
-            for item in self._newest_sense_only(batch):
-                if item.handler is not None:
-                    self.publish(item.handler(item))
-            if batch or core.clock.monotonic() >= core.next_timer():
-                self.publish(core.on_timer())
+        try:
+            self.start()
+            say(self.role, "up, waiting for the world")
+            self.loop()
+        finally:
+            self.body.halt()  # also on an exception: a ROS 2 robot gets a zero command
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, self.role)
+        core = self.core
         say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {core.stale_senses} "
                        f"stale senses; rejected {core.rejected.total} messages "
                        f"{core.rejected.to_dict()}")
@@ -143,20 +206,23 @@ class RobotNode:
                     stale_senses=core.stale_senses, rejected=core.rejected.to_dict())
         return 0
 
-    def _newest_sense_only(self, batch: list[Item]) -> list[Item]:
-        """Real time: a robot that fell behind acts on its newest sense only, instead of
-        working through a backlog of periods already gone."""
-        if not self.core.realtime:
-            return batch
-        senses = [k for k, item in enumerate(batch) if item.handler == self._on_sense]
-        self.core.stale_senses += max(0, len(senses) - 1)
-        stale = set(senses[:-1])
-        return [item for k, item in enumerate(batch) if k not in stale]
-
-    def _on_sense(self, item: Item) -> list[Out]:
-        if self.feed.ring:
-            self.core.on_states(self.feed.latest())
-        return self.core.on_sense(item.payload)
+    def loop(self) -> None:
+        core, body = self.core, self.body
+        while not self.stop.is_set() and not core.done:
+            due = min(core.next_timer(), body.next_timer())
+            item = self.inbox.get(min(due - core.clock.monotonic(), MAX_WAIT))
+            batch: list[Item] = []
+            while item is not None:  # all that has come, then the timers
+                batch.append(item)
+                item = self.inbox.get_nowait()
+            for item in body.select(batch):
+                if item.handler is not None:
+                    self.publish(item.handler(item))
+            now = core.clock.monotonic()
+            if now >= body.next_timer():
+                self.publish(body.timer())
+            if batch or now >= core.next_timer():
+                self.publish(core.on_timer())
 
     def _on_token(self, item: Item) -> list[Out]:
         parsed = keys.parse_alive(item.key)
@@ -168,7 +234,7 @@ class RobotNode:
             if item.alive and not self.joined:
                 self.join()
         elif role == "world":
-            self.core.on_world(bool(item.alive))
+            self.body.on_world(bool(item.alive))
         elif role == "robot" and rid is not None:
             return self.core.on_peer(rid, bool(item.alive))
         return []
@@ -179,7 +245,8 @@ class RobotNode:
         self.feed.sync(self.core.cells, self.core.coalesce)
         for out in outs or ():
             if out.leaf == "state" and out.cell is not None:
-                key = keys.state_key(self.fleet, self.id, out.cell)
+                self.bus.put(keys.state_key(self.fleet, self.id, out.cell), out.payload)
+            elif out.leaf == "cmd":
+                self.body.command(out)
             else:
-                key = self.keys[out.leaf]
-            self.bus.put(key, out.payload)
+                self.bus.put(self.links_key, out.payload)

@@ -44,11 +44,13 @@ class Clock:
 
 @dataclass(frozen=True)
 class Out:
-    """Something to publish: leaf in "state", "cmd", "links" (the state in `cell`)."""
+    """Something to publish: leaf in "state", "cmd", "links" (the state in `cell`; a
+    command also as its (v, ω), for a body that speaks another format)."""
 
     leaf: str
     payload: bytes
     cell: cells.Cell | None = None
+    cmd: tuple[float, float] | None = None
 
 
 class RobotCore:
@@ -116,9 +118,12 @@ class RobotCore:
             return None
 
     def on_sense(self, payload: bytes) -> list[Out]:
+        """A sense from the world, as it came on the wire."""
         sense = self._decode(Sense.decode, payload)
-        if sense is None:
-            return []
+        return [] if sense is None else self.on_reading(sense)
+
+    def on_reading(self, sense: Sense) -> list[Out]:
+        """A sense, decoded (or made by a body of the robot's own odometry and sensors)."""
         if sense.id != self.id:
             self.rejected.add("id_mismatch")
             return []
@@ -242,10 +247,10 @@ class RobotCore:
         if views is None:
             return []
         cmd = self.controller.step(np.array(sense.pose), sense.obstacles, views, sense.t)
-        self.cmd_payload = Command(self.id, sense.tick, sense.t,
-                                   (float(cmd[0]), float(cmd[1]))).encode()
+        v_omega = (float(cmd[0]), float(cmd[1]))
+        self.cmd_payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
         self.cmd_sent_for = sense.tick
-        out = [Out("cmd", self.cmd_payload)]
+        out = [Out("cmd", self.cmd_payload, cmd=v_omega)]
         if report_due(sense.tick, self.id, self.report_every):
             out.append(self.link_report())
         return out
