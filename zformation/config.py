@@ -150,7 +150,6 @@ class BodyConfig:
 class RobotConfig:
     id: int
     pose: tuple[float, float, float]
-    body: tuple[tuple[str, Any], ...] = ()  # [body] keys this robot overrides, in order
 
 
 @dataclass(frozen=True)
@@ -228,12 +227,14 @@ class Config:
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
+    # the [body] keys a [[robots]] entry overrides: (id, ((key, value), ...)), in id order
+    body_overrides: tuple[tuple[int, tuple[tuple[str, Any], ...]], ...] = ()
     unknown_obstacles: tuple[int, ...] = ()  # indices of the obstacles with known = false
 
     def body_of(self, robot_id: int) -> BodyConfig:
         """Robot `robot_id`'s body: [body] with its [[robots]] overrides, namespace resolved."""
-        robot = next(r for r in self.robots if r.id == robot_id)
-        return dataclasses.replace(self.body, **dict(robot.body)).resolved(robot_id)
+        own = dict(dict(self.body_overrides).get(robot_id, ()))
+        return dataclasses.replace(self.body, **own).resolved(robot_id)
 
     @property
     def ros2_ids(self) -> tuple[int, ...]:
@@ -274,7 +275,8 @@ class Config:
             "scenario": asdict(self.scenario),
             "control": _drop_none(asdict(self.control)),
             "world": asdict(self.world),
-            "robots": [{"id": r.id, "pose": list(r.pose), **dict(r.body)} for r in self.robots],
+            "robots": [{"id": r.id, "pose": list(r.pose),
+                        **dict(dict(self.body_overrides).get(r.id, ()))} for r in self.robots],
             "obstacles": [o.to_dict() | ({"known": False} if k in self.unknown_obstacles else {})
                           for k, o in enumerate(self.obstacles)],
             "network": _drop_none(asdict(self.network)),
@@ -286,7 +288,7 @@ class Config:
             out["formation"] = _drop_none(asdict(self.formation))
         if self.planner.kind != "none":
             out["planner"] = _drop_none(asdict(self.planner))
-        if self.body != BodyConfig() or any(r.body for r in self.robots):
+        if self.body != BodyConfig() or self.body_overrides:
             out["body"] = asdict(self.body)
         return json.loads(json.dumps(out))
 
@@ -629,11 +631,15 @@ def _body(raw: Any, name: str = "body") -> BodyConfig:
     return body
 
 
-def _robots(raw: Any) -> tuple[RobotConfig, ...]:
-    """[[robots]]: id, pose and any [body] key this robot has of its own."""
+Overrides = tuple[tuple[int, tuple[tuple[str, Any], ...]], ...]
+
+
+def _robots(raw: Any) -> tuple[tuple[RobotConfig, ...], Overrides]:
+    """[[robots]]: id, pose and any [body] key this robot has of its own (the overrides)."""
     if not isinstance(raw, list):
         raise ConfigError("robots", "must be an array of tables ([[robots]])")
     robots: list[RobotConfig] = []
+    overrides: dict[int, tuple[tuple[str, Any], ...]] = {}
     for k, item in enumerate(raw):
         name = f"robots[{k}]"
         if not isinstance(item, dict):
@@ -643,12 +649,12 @@ def _robots(raw: Any) -> tuple[RobotConfig, ...]:
                               name, _ROBOT)
         if own:
             parsed = _body(own, name)
-            robot = dataclasses.replace(robot, body=tuple(
-                (key, getattr(parsed, key)) for key in _BODY if key in own))
+            overrides[robot.id] = tuple((key, getattr(parsed, key)) for key in _BODY
+                                        if key in own)
         if any(r.id == robot.id for r in robots):
             raise ConfigError(f"robots[{k}].id", f"duplicate robot id {robot.id}")
         robots.append(robot)
-    return tuple(sorted(robots, key=lambda r: r.id))
+    return tuple(sorted(robots, key=lambda r: r.id)), tuple(sorted(overrides.items()))
 
 
 def _fleet(raw: Any, seed: int) -> tuple[RobotConfig, ...]:
@@ -731,10 +737,11 @@ def parse_config(raw: dict) -> Config:
     world = _world(raw.get("world", {}), control.rate)
     if "robots" in raw and "fleet" in raw:
         raise ConfigError("fleet", "give either [[robots]] or [fleet], not both")
+    overrides: Overrides = ()
     if "fleet" in raw:
         robots = _fleet(raw["fleet"], scenario.seed)
     else:
-        robots = _robots(raw.get("robots", []))
+        robots, overrides = _robots(raw.get("robots", []))
     if not robots:
         raise ConfigError("robots", "the fleet is empty: list [[robots]] or set [fleet] count")
     formation = _formation(raw["formation"]) if "formation" in raw else FormationConfig()
@@ -747,7 +754,7 @@ def parse_config(raw: dict) -> Config:
         network=parse_section(NetworkConfig, raw.get("network", {}), "network", _NETWORK),
         runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
-        formation=formation, body=body,
+        formation=formation, body=body, body_overrides=overrides,
         viewer=_viewer(raw.get("viewer", {}), control.rate))
     _distinct_namespaces(config)
     cell = config.runtime.cell_side(control.interaction_range)

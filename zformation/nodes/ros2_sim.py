@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -91,8 +92,7 @@ class Ros2SimNode:
     # -- wiring ---------------------------------------------------------------------------
     def start(self) -> None:
         for robot in self.robots.values():
-            self.bus.subscribe(robot.keys["cmd_vel"],
-                               self.inbox.sink(lambda item, r=robot: self._cmd(r, item)))
+            self.bus.subscribe(robot.keys["cmd_vel"], self.inbox.sink(self._cmd_of(robot)))
             for name in robot.writers:
                 self.bus.publisher(robot.keys[name])
             for token in robot.node.tokens():
@@ -102,6 +102,9 @@ class Ros2SimNode:
         for leaf in ("truth", "obstacles", "events"):
             self.bus.publisher(keys.world_key(self.fleet, leaf))
         self.bus.token(keys.alive_key(self.fleet, "world"))
+
+    def _cmd_of(self, robot: SimRobot) -> Callable[[Item], None]:
+        return lambda item: self._cmd(robot, item)
 
     def _cmd(self, robot: SimRobot, item: Item) -> None:
         """A command on a robot's cmd_vel: held until the next; a stamped one older than

@@ -186,12 +186,13 @@ def encode_scan(ns: int, frame_id: str, angle_min: float, angle_increment: float
 
 def decode_scan(payload: bytes) -> Scan:
     msg = decode(payload, LASER_SCAN)
-    geometry = _finite((msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max),
-                       "scan geometry")
-    if geometry[1] == 0.0 or not 0.0 <= geometry[2] < geometry[3]:
-        raise MessageError("bad_scan", f"angle_increment, range_min, range_max: {geometry[1:]}")
-    return Scan(stamp_ns(msg.header.stamp), msg.header.frame_id, *geometry,
-                np.asarray(msg.ranges, dtype=np.float32))
+    angle_min, increment, range_min, range_max = _finite(
+        (msg.angle_min, msg.angle_increment, msg.range_min, msg.range_max), "scan geometry")
+    if increment == 0.0 or not 0.0 <= range_min < range_max:
+        raise MessageError("bad_scan", f"angle_increment {increment}, range_min {range_min}, "
+                                       f"range_max {range_max}")
+    return Scan(stamp_ns(msg.header.stamp), msg.header.frame_id, angle_min, increment,
+                range_min, range_max, np.asarray(msg.ranges, dtype=np.float32))
 
 
 # -- tf2_msgs/TFMessage ------------------------------------------------------------------------
