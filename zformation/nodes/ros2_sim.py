@@ -182,6 +182,8 @@ class Ros2SimNode:
         plan = first_plan(self.config)
         if plan is not None:
             self.bus.put(keys.world_key(self.fleet, "plan"), plan.encode())
+        say("world", f"realtime run of {self.config.scenario.duration:g} s with robots "
+                     f"{sorted(self.alive)} (ROS 2 bodies)")
         run = self.authority.begin()
         self.publish_event("start", None, clock="realtime", robots=sorted(self.alive),
                            t0=run.t0, body="ros2")
