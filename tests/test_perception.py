@@ -162,7 +162,7 @@ def test_a_pole_before_a_wall_is_kept():
     np.testing.assert_allclose(endpoints(walls)[:, 0], 4.5, atol=1e-9)
 
 
-def test_a_lone_return_at_a_circles_grazing_edge_joins_it():
+def test_a_lone_return_at_a_circles_grazing_edge_is_covered_by_it():
     """Near a tangent the returns spread past the jump; the last one is on the fitted circle
     and makes no obstacle of its own."""
     pose = (1.0, -2.0, -1.5561803849279103)
