@@ -91,13 +91,27 @@ def test_tf_is_the_truth_for_every_robot_and_tick(run_file, tmp_path, zformation
     for (timestamp, data), (log_time, truth) in zip(tf, truths, strict=True):
         assert timestamp == log_time == round(truth.t * 1e9)
         transforms = msgs.decode_tf(data)
-        assert [tr.child for tr in transforms] == [base_frame(i) for i in truth.ids]
+        assert [tr.child for tr in transforms] == [f"robot{i}/base_link" for i in truth.ids]
         assert {tr.parent for tr in transforms} == {"map"}
         assert {tr.stamp_ns for tr in transforms} == {timestamp}
         got, want = np.array([tr.pose for tr in transforms]), np.array(truth.poses)
         np.testing.assert_allclose(got[:, :2], want[:, :2], rtol=0, atol=1e-9)
         assert np.abs(wrap(got[:, 2] - want[:, 2])).max() < 1e-9
-    assert base_frame(1) == "robot1/base_link"
+
+
+def test_frames_follow_the_body_namespace(tmp_path, zformation_main):
+    """A robot's /tf frame is the one its ROS 2 body publishes: <namespace>/base_link."""
+    run = tmp_path / "named.mcap"
+    config = load_config(CONFIGS / "paper_fig5.toml", ["scenario.duration=1",
+                                                       'body.namespace="/a200_{id}"'])
+    run_batch(config, run)
+    export(zformation_main, run, tmp_path / "bag")
+    topics = read_bag(tmp_path / "bag")
+    children = {tr.child for _, d in topics["/tf"][1] for tr in msgs.decode_tf(d)}
+    assert children == {f"a200_{i}/base_link" for i in range(4)}
+    assert children == {base_frame(config, i) for i in range(4)}
+    robots = msgs.decode_markers(topics["/zformation/robots"][1][0][1])
+    assert {m.frame_id for m in robots} == children
 
 
 def test_the_markers_rviz2_draws(run_file, tmp_path, zformation_main):
@@ -132,7 +146,7 @@ def test_the_markers_rviz2_draws(run_file, tmp_path, zformation_main):
         assert ends == {tuple(sorted((tuple(xy[i]), tuple(xy[j])))) for i, j in close}
         assert len(graph.colors) == len(graph.points)
     robots = msgs.decode_markers(topics["/zformation/robots"][1][0][1])
-    assert {m.frame_id for m in robots} == {base_frame(i) for i in range(4)}
+    assert {m.frame_id for m in robots} == {f"robot{i}/base_link" for i in range(4)}
     assert all(m.frame_locked for m in robots)
 
 
@@ -172,7 +186,7 @@ def with_ros2_topics(src: Path, dst: Path) -> dict[str, list[tuple[int, bytes]]]
     odometry of robot 1 every 0.1 s, a /tf of the robots' own, an untyped topic."""
     raw = read_raw(src)
     taken: dict[str, list[tuple[int, bytes]]] = {}
-    tap = Ros2Tap(0)
+    tap = Ros2Tap([0])
     with RunLogWriter(dst, raw.metadata[CONFIG_METADATA]["json"]) as log:
         for topic, items in raw.messages.items():
             for t, data in items:

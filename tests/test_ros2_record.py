@@ -19,6 +19,7 @@ import pytest
 from mcap.reader import make_reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from zformation.cli import _ros2_tap
 from zformation.config import NetworkConfig, load_config
 from zformation.net import keys
 from zformation.net.endpoints import NetOptions
@@ -30,7 +31,8 @@ from zformation.ros2.rmw import topic_key
 from zformation.ros2.tap import Ros2Tap
 from zformation.runlog import read_raw
 
-FIG5 = Path(__file__).resolve().parent.parent / "configs" / "paper_fig5.toml"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+FIG5 = CONFIGS / "paper_fig5.toml"
 FLEET = "paper"
 STARTUP = 15.0
 ODOM_KEY = topic_key(0, "/robot1/odom", msgs.ODOMETRY, msgs.type_hash(msgs.ODOMETRY))
@@ -57,7 +59,7 @@ def recorded(free_port, tmp_path):
     stop = threading.Event()
     sent: dict[str, list[bytes]] = {}
     with router, client(free_port) as recorder_bus, client(free_port) as bus:
-        node = RecorderNode(config, recorder_bus, out, stop, ros2=Ros2Tap(0))
+        node = RecorderNode(config, recorder_bus, out, stop, ros2=Ros2Tap([0]))
         thread = threading.Thread(target=node.run, daemon=True)
         thread.start()
         try:
@@ -184,3 +186,13 @@ def test_the_main_job_loads_no_rosbags():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_the_tap_records_the_domains_of_the_config_ros2_bodies():
+    """`record` taps the domains of the fleet's ROS 2 bodies unasked; --ros2-domain adds
+    one; a fleet of world bodies has no tap unless asked."""
+    ros2 = CONFIGS / "ros2_fig5.toml"
+    assert _ros2_tap(load_config(FIG5), None) is None
+    assert _ros2_tap(load_config(FIG5), 3).key_exprs == ("3/**",)
+    assert _ros2_tap(load_config(ros2), None).key_exprs == ("0/**",)
+    assert _ros2_tap(load_config(ros2, ["body.domain_id=7"]), 3).key_exprs == ("3/**", "7/**")

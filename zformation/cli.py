@@ -80,7 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("world", help="the world process: truth, physics and sensing")
     _config_args(p)
     _net_args(p)
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep (default) or realtime; ROS 2 bodies: realtime only")
     p.add_argument("--expect-recorder", action="store_true",
                    help="wait for a recorder before the first tick")
     p.add_argument("--json", action="store_true", help=JSON_HELP)
@@ -104,7 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     _net_args(p)
     p.add_argument("--out", default=None, help="run log path (default runs/<name>-<time>.mcap)")
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="lockstep (default) or realtime; ROS 2 bodies: realtime only")
+    p.add_argument("--no-world", action="store_true",
+                   help="no world process: router, robots and recorder only, for ROS 2 "
+                        "robots already on the network; ends after scenario.duration")
     p.add_argument("--plot", default=None, metavar="FIG.png",
                    help="figure path (default beside the run log)")
     p.add_argument("--json", action="store_true",
@@ -242,15 +247,47 @@ def _config_passthrough(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def run_clock(config: Config, asked: str | None) -> str:
+    """The clock of a run: as asked (lockstep by default); a fleet with ROS 2 bodies runs
+    in real time, and refuses lockstep (a real robot does not wait)."""
+    if not config.ros2_ids:
+        return asked or "lockstep"
+    if asked == "lockstep":
+        raise ConfigError("--clock", f"robots {list(config.ros2_ids)} have a ROS 2 body, "
+                                     f"which runs in real time only (a real robot does not "
+                                     f"wait): leave --clock out")
+    if len(config.ros2_ids) != len(config.ids):
+        raise ConfigError("body.kind", "a fleet mixing world and ros2 bodies cannot be run "
+                                       "by one world: give every robot the same kind")
+    return "realtime"
+
+
+def _ros2_extra(what: str) -> None:
+    """A clear line when the ROS 2 extra (rosbags) is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("rosbags") is None:
+        raise ConfigError("body.kind", f"{what} needs the ROS 2 extra: "
+                                       f"pip install 'zformation[ros2]'")
+
+
 def cmd_world(args: argparse.Namespace) -> int:
     from zformation.config import load_config
     from zformation.nodes.common import open_bus, stop_event
-    from zformation.nodes.world import WorldNode
 
     config = load_config(args.config, args.overrides)
+    clock = run_clock(config, args.clock)
     stop = stop_event()
+    if config.ros2_ids:
+        _ros2_extra("the ROS 2 stand-in world")
+        from zformation.nodes.ros2_sim import Ros2SimNode
+
+        with open_bus(config, _net_options(args), "world") as bus:
+            return Ros2SimNode(config, bus, stop, args.expect_recorder).run()
+    from zformation.nodes.world import WorldNode
+
     with open_bus(config, _net_options(args), "world") as bus:
-        return WorldNode(config, bus, args.clock, stop, args.expect_recorder).run()
+        return WorldNode(config, bus, clock, stop, args.expect_recorder).run()
 
 
 def cmd_robot(args: argparse.Namespace) -> int:
@@ -262,24 +299,35 @@ def cmd_robot(args: argparse.Namespace) -> int:
     if args.id not in config.ids:
         raise ConfigError("--id", f"robot {args.id} is not in the fleet {list(config.ids)}",
                           args.config)
+    body = None
+    if config.body_of(args.id).kind == "ros2":
+        _ros2_extra(f"robot {args.id}'s ROS 2 body")
+        from zformation.nodes.ros2_body import Ros2Body
+
+        body = Ros2Body(config, args.id)
     stop = stop_event()
     with open_bus(config, _net_options(args), "robot") as bus:
-        return RobotNode(config, args.id, bus, stop, args.expect_recorder).run()
+        return RobotNode(config, args.id, bus, stop, args.expect_recorder, body).run()
 
 
-def _ros2_tap(domain_id: int | None) -> Any:  # Ros2Tap | None, loaded lazily
-    """The recorder's ROS 2 tap of `domain_id` (None: no tap), loaded only when asked for:
-    it needs rosbags, the optional 'ros2' extra."""
-    if domain_id is None:
+def _ros2_tap(config: Config, domain_id: int | None) -> Any:  # Ros2Tap | None, lazily
+    """The recorder's ROS 2 tap (None: none) of the domains of the fleet's ROS 2 bodies and
+    of --ros2-domain `domain_id`, loaded only then: it needs rosbags, the 'ros2' extra."""
+    domains = {config.body_of(rid).domain_id for rid in config.ros2_ids}
+    if domain_id is not None:
+        if domain_id < 0:
+            raise ConfigError("--ros2-domain",
+                              f"must be a ROS 2 domain id (>= 0), got {domain_id}")
+        domains.add(domain_id)
+    if not domains:
         return None
-    if domain_id < 0:
-        raise ConfigError("--ros2-domain", f"must be a ROS 2 domain id (>= 0), got {domain_id}")
     try:
         from zformation.ros2.tap import Ros2Tap
     except ImportError as exc:
-        raise ConfigError("--ros2-domain", f"needs the 'ros2' extra ({exc.name} is missing): "
-                                           "pip install 'zformation[ros2]'") from None
-    return Ros2Tap(domain_id)
+        raise ConfigError("--ros2-domain" if domain_id is not None else "body.kind",
+                          f"the recorder's ROS 2 tap needs the 'ros2' extra ({exc.name} is "
+                          "missing): pip install 'zformation[ros2]'") from None
+    return Ros2Tap(sorted(domains))
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -288,7 +336,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from zformation.nodes.recorder import RecorderNode
 
     config = load_config(args.config, args.overrides)
-    ros2 = _ros2_tap(args.ros2_domain)
+    ros2 = _ros2_tap(config, args.ros2_domain)
     stop = stop_event()
     with open_bus(config, _net_options(args), "recorder") as bus:
         return RecorderNode(config, bus, Path(args.out), stop, ros2).run()
@@ -316,15 +364,22 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from zformation.runlog import read_run_log
 
     config = load_config(args.config, args.overrides)
+    clock = run_clock(config, args.clock)
+    if args.no_world and not config.ros2_ids:
+        raise ConfigError("--no-world", "needs robots with a ROS 2 body ([body] kind = "
+                                        "\"ros2\"): nothing else drives a world-bodied robot")
+    if config.ros2_ids:
+        _ros2_extra("a fleet with ROS 2 bodies")
     zenoh_config(config.network, _net_options(args), "world")  # bad endpoints: before any child
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     stop = stop_event()
     started = time.monotonic()
     if args.view is not None and not 0 < args.view < 65536:
         raise ConfigError("--view", f"must be a TCP port (1..65535), got {args.view}")
-    _ros2_tap(args.ros2_domain)  # a bad domain or a missing extra: before any child
-    code = Launcher(config, _config_passthrough(args), _net_options(args), out, args.clock,
-                    stop, args.view, ros2_domain=args.ros2_domain).run()
+    _ros2_tap(config, args.ros2_domain)  # a bad domain or a missing extra: before any child
+    code = Launcher(config, _config_passthrough(args), _net_options(args), out, clock,
+                    stop, args.view, world=not args.no_world,
+                    ros2_domain=args.ros2_domain).run()
     if not out.exists():
         print(f"zformation launch: no run log was written ({out})", file=sys.stderr)
         return code or 1
@@ -337,7 +392,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         status.emit("launch", "summary", out=str(out), code=code, figure=str(figure),
                     metrics=metrics.to_dict())
         return code
-    print(f"wrote {out} ({args.clock} run in {time.monotonic() - started:.1f} s)")
+    print(f"wrote {out} ({clock} run in {time.monotonic() - started:.1f} s)")
     print(format_summary(metrics))
     print(f"figure: {figure}")
     print(foxglove_hint(config, out))

@@ -35,6 +35,7 @@ from zformation.net.messages import (
     Impair,
     LinkReport,
     MessageError,
+    RunStart,
     Sense,
     State,
     Truth,
@@ -52,7 +53,8 @@ FIFO_CAPACITY = 1 << 16  # messages waiting inside Zenoh; beyond, their publishe
 IDLE_WAIT = 0.002  # s between two drains that found nothing
 DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
             "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
-            "obstacles": decode_obstacles, "impair": Impair.decode, "plan": PlanMessage.decode}
+            "obstacles": decode_obstacles, "impair": Impair.decode, "plan": PlanMessage.decode,
+            "start": RunStart.decode}
 END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, while the
 # world and robots still have liveliness tokens (each leaves after its last message)
 
@@ -60,7 +62,7 @@ END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, w
 class Tap(Protocol):
     """Keys beyond the fleet's that the recorder records, and how (the ROS 2 tap)."""
 
-    key_expr: str  # what the recorder subscribes for the tap, e.g. "0/**"
+    key_exprs: tuple[str, ...]  # what the recorder subscribes for the tap, e.g. ("0/**",)
 
     def take(self, log: RunLogWriter, key: str, payload: bytes, log_time_ns: int
              ) -> str | None:
@@ -84,12 +86,13 @@ class RecorderNode:
     def run(self) -> int:
         with RunLogWriter(self.out, self.config.to_json()) as log:
             feed = self.bus.subscribe_fifo(keys.fleet_prefix(self.fleet), FIFO_CAPACITY)
-            tapped = (self.bus.subscribe_fifo(self.ros2.key_expr, FIFO_CAPACITY)
-                      if self.ros2 is not None else None)
+            tapped = [self.bus.subscribe_fifo(key_expr, FIFO_CAPACITY)
+                      for key_expr in (self.ros2.key_exprs if self.ros2 is not None else ())]
             self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
             syncs = self.bus.serve(keys.sync_key(self.fleet))
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
-            also = f" and {self.ros2.key_expr} (ROS 2)" if self.ros2 is not None else ""
+            also = (f" and {', '.join(self.ros2.key_exprs)} (ROS 2)" if self.ros2 is not None
+                    else "")
             say("recorder", f"recording zf/{self.fleet}/**{also} to {self.out}")
             status.emit("recorder", "recording", out=str(self.out))
             flush = Deadline(FLUSH_EVERY)
@@ -101,8 +104,8 @@ class RecorderNode:
                     self._take(log, key, payload)
                     if end is None and self._is_end(key, payload):
                         end = Deadline(END_GRACE)
-                if tapped is not None:
-                    ros2 = tapped.drain()
+                for ros2_feed in tapped:
+                    ros2 = ros2_feed.drain()
                     for key, payload in ros2:
                         self._take_ros2(log, key, payload)
                     batch += ros2
@@ -117,7 +120,7 @@ class RecorderNode:
                     flush = Deadline(FLUSH_EVERY)
             for key, payload in feed.drain():  # what came with the last tokens' going
                 self._take(log, key, payload)
-            for key, payload in tapped.drain() if tapped is not None else ():
+            for key, payload in (sample for ros2_feed in tapped for sample in ros2_feed.drain()):
                 self._take_ros2(log, key, payload)
             counts = {"received": str(self.received), "written": str(log.written),
                       "viewer": str(log.derived)}

@@ -4,10 +4,10 @@ A rosbag2 directory (rosbags' writer: MCAP storage, metadata.yaml of version 9, 
 writes) that ``ros2 bag play DIR`` replays into ROS 2 and rviz2 shows with fixed frame
 ``map``:
 
-* ``/tf`` (tf2_msgs/TFMessage): each tick, one transform ``map`` → ``robot<id>/base_link``
-  per robot, the log's poses (the world's truth, or the robots' shared states in a log
-  without truth: ``RunLog.source``); no ``/tf_static``, as nothing in the run is fixed
-  to a robot;
+* ``/tf`` (tf2_msgs/TFMessage): each tick, one transform ``map`` → ``<namespace>/base_link``
+  per robot (its [body] namespace: ``robot<id>/base_link`` by default), the log's poses
+  (the world's truth, or the robots' shared states in a log without truth:
+  ``RunLog.source``); no ``/tf_static``, as nothing in the run is fixed to a robot;
 * ``/zformation/world`` (visualization_msgs/MarkerArray): the obstacles (circles as
   cylinders, segments and polygons as line strips), the goal of the moment and the
   waypoints; ``/zformation/graph``: the neighbour graph, a LINE_LIST between the robots
@@ -56,14 +56,10 @@ PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15
            (0.74, 0.74, 0.13), (0.09, 0.75, 0.81))  # matplotlib's tab10
 
 
-def namespace(robot_id: int) -> str:
-    """A robot's ROS 2 namespace (until the config's [body] names it)."""
-    return f"/robot{robot_id}"
-
-
-def base_frame(robot_id: int) -> str:
-    """A robot's frame in /tf: ``<namespace without its leading />/base_link``."""
-    return f"{namespace(robot_id).strip('/')}/base_link"
+def base_frame(config: Config, robot_id: int) -> str:
+    """A robot's frame in /tf: ``<its body's namespace without the leading />/base_link``
+    (``robot<id>/base_link`` by default), the frame its ROS 2 body publishes."""
+    return config.body_of(robot_id).base_frame
 
 
 @dataclass
@@ -151,11 +147,12 @@ def _derived(log: RunLog, config: Config) -> dict[str, list[tuple[int, bytes]]]:
     obstacles = log.obstacles or config.obstacles
     d_star = config.desired_distances()
     columns = np.array([config.ids.index(i) if i in config.ids else -1 for i in log.ids])
+    frames = [base_frame(config, rid) for rid in log.ids]
     for row, ns in enumerate(int(t) for t in log.log_times):
         poses = log.poses[row]
         present = [n for n in range(len(log.ids)) if np.isfinite(poses[n]).all()]
         out[TF_TOPIC].append((ns, msgs.encode_tf([
-            msgs.Transform(ns, MAP_FRAME, base_frame(log.ids[n]), tuple(poses[n].tolist()))
+            msgs.Transform(ns, MAP_FRAME, frames[n], tuple(poses[n].tolist()))
             for n in present])))
         if row % stride == 0 or row == len(log.log_times) - 1:
             t = float(log.times[row])
@@ -232,7 +229,7 @@ def _robot_markers(config: Config, ids: list[int], ns: int) -> list[msgs.Marker]
     markers = []
     for rid in ids:
         rgb = PALETTE[rid % len(PALETTE)]
-        frame = base_frame(rid)
+        frame = base_frame(config, rid)
         markers += [
             msgs.Marker("robots", 3 * rid, "cylinder", frame, ns, z=0.075,
                         scale=(2.0 * r, 2.0 * r, 0.15), color=(*rgb, 0.8), frame_locked=True),

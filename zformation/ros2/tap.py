@@ -1,7 +1,8 @@
 """The recorder's ROS 2 tap: the ROS 2 topics seen on rmw_zenoh data keys, into the run log.
 
-`RecorderNode` subscribes ``Ros2Tap.key_expr`` (``<domain>/**``) beside ``zf/<fleet>/**``
-and hands every sample to ``take``. A key ``<domain>/<topic>/<pkg>::msg::dds_::<Name>_/
+`RecorderNode` subscribes ``Ros2Tap.key_exprs`` (``<domain>/**`` for each domain: those
+of the fleet's ROS 2 bodies, and ``--ros2-domain``) beside ``zf/<fleet>/**`` and hands
+every sample to ``take``. A key ``<domain>/<topic>/<pkg>::msg::dds_::<Name>_/
 RIHS01_<hash>`` of a type that rosbags' Jazzy typestore knows, with that type's hash, is
 written on the channel of its ROS 2 topic ("/robot1/odom"): message encoding ``cdr``, a
 ``ros2msg`` schema record named by the type ("nav_msgs/msg/Odometry") whose data is the
@@ -15,6 +16,7 @@ does not decode as its type is written and counted as malformed, as on the zf ch
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from zformation.net.messages import MessageError
@@ -39,9 +41,9 @@ class _Route:
 class Ros2Tap:
     """Decides and registers the channel of each key once, then writes its samples."""
 
-    def __init__(self, domain_id: int):
-        self.domain_id = domain_id
-        self.key_expr = f"{domain_id}/**"
+    def __init__(self, domain_ids: Iterable[int]):
+        self.domain_ids = tuple(sorted(set(domain_ids)))
+        self.key_exprs = tuple(f"{d}/**" for d in self.domain_ids)
         self.taken = 0
         self._routes: dict[str, _Route] = {}
 
@@ -69,7 +71,7 @@ class Ros2Tap:
     def _route(self, log: RunLogWriter, key: str) -> _Route:
         parsed = parse_topic_key(key)
         reason = None
-        if parsed is None or parsed.domain_id != self.domain_id:
+        if parsed is None or parsed.domain_id not in self.domain_ids:
             reason = UNKNOWN_KEY
         elif parsed.type_name not in msgs.STORE.types:
             reason = UNKNOWN_TYPE
