@@ -75,6 +75,7 @@ def test_data_key_keeps_inner_slashes_and_resolves_relative_names():
 @pytest.mark.parametrize("key", [
     LISTENER_SUB, "chatter", "0/chatter/std_msgs::msg::dds_::String_",
     "x/chatter/std_msgs::msg::dds_::String_/" + STRING_HASH,
+    "²/chatter/std_msgs::msg::dds_::String_/" + STRING_HASH,  # a digit, not a decimal
     "0/chatter/std_msgs/msg/String/" + STRING_HASH, "0/chatter/std_msgs::msg::dds_::_/RIHS01_",
 ])
 def test_parse_topic_key_refuses_other_keys(key):
@@ -262,6 +263,7 @@ def test_parse_token_ignores_a_backends_chunk():
     LISTENER_NODE.replace("@ros2_lv", "@ros2"),  # another admin space
     LISTENER_NODE.replace("/NN/", "/XX/"),  # an unknown kind
     LISTENER_NODE.replace("/2/", "/two/", 1),
+    LISTENER_NODE.replace("/2/", "/²/", 1),
     LISTENER_NODE.rsplit("/", 1)[0],  # no node name
     LISTENER_NODE.replace("/0/0/", "/0//"),  # an empty chunk
     LISTENER_SUB.rsplit("/", 1)[0],  # no QoS

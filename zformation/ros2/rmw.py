@@ -20,7 +20,7 @@ publication cache of TRANSIENT_LOCAL publishers); ``ZENOH_SESSION_CONFIG_URI``,
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntEnum, StrEnum
 from typing import NamedTuple
 
@@ -51,6 +51,10 @@ def resolve(namespace: str, name: str) -> str:
     if name.startswith("/"):
         return name
     return f"{namespace.rstrip('/')}/{name}"
+
+
+def _is_decimal(text: str) -> bool:
+    return text.isascii() and text.isdigit()
 
 
 def mangle(name: str) -> str:
@@ -84,7 +88,7 @@ class TopicKey:
 def parse_topic_key(key: str) -> TopicKey | None:
     """The parts of a data key written by ``topic_key``; None for any other key."""
     parts = key.split("/")
-    if len(parts) < 4 or not parts[0].isdigit() or not parts[-1].startswith("RIHS01_"):
+    if len(parts) < 4 or not _is_decimal(parts[0]) or not parts[-1].startswith("RIHS01_"):
         return None
     type_name = ros_type_name(parts[-2])
     if type_name is None:
@@ -207,20 +211,20 @@ def qos_to_keyexpr(qos: QoS) -> str:
     QOS_DEFAULT is "::,10:,:,:,,"."""
     d = _RMW_ZENOH_DEFAULT
 
-    def field_(value: int, default: int) -> str:
+    def written(value: int, default: int) -> str:
         return "" if value == default else str(int(value))
 
     def duration(value: Duration, default: Duration) -> str:
-        return f"{field_(value.sec, default.sec)},{field_(value.nsec, default.nsec)}"
+        return f"{written(value.sec, default.sec)},{written(value.nsec, default.nsec)}"
 
     return ":".join([
-        field_(qos.reliability, d.reliability),
-        field_(qos.durability, d.durability),
-        field_(qos.history, d.history) + "," + field_(qos.depth, d.depth),
+        written(qos.reliability, d.reliability),
+        written(qos.durability, d.durability),
+        written(qos.history, d.history) + "," + written(qos.depth, d.depth),
         duration(qos.deadline, d.deadline),
         duration(qos.lifespan, d.lifespan),
-        field_(qos.liveliness, d.liveliness) + "," + duration(qos.liveliness_lease,
-                                                             d.liveliness_lease),
+        written(qos.liveliness, d.liveliness) + ","
+        + duration(qos.liveliness_lease, d.liveliness_lease),
     ])
 
 
@@ -256,7 +260,7 @@ def _number(text: str, default: int, keyexpr: str) -> int:
     """An unsigned decimal, or `default` for an empty field (str_to_size_t)."""
     if not text:
         return int(default)
-    if not (text.isascii() and text.isdigit()) or int(text) >= 1 << 64:
+    if not _is_decimal(text) or int(text) >= 1 << 64:
         raise ValueError(f"QoS keyexpr {keyexpr!r}: {text!r} is not an unsigned 64-bit number")
     return int(text)
 
@@ -353,9 +357,8 @@ def parse_token(key: str) -> Token | None:
     a bad QoS). Further chunks, such as the ``backends:…`` of Rolling's buffer-aware
     endpoints (rmw_zenoh PR 930), are ignored."""
     parts = key.split("/")
-    if len(parts) < _NODE_CHUNKS or "" in parts or parts[0] != ADMIN_SPACE:
-        return None
-    if not parts[1].isdigit():
+    if (len(parts) < _NODE_CHUNKS or "" in parts or parts[0] != ADMIN_SPACE
+            or not _is_decimal(parts[1])):
         return None
     try:
         kind = EntityKind(parts[5])
@@ -372,10 +375,8 @@ def parse_token(key: str) -> Token | None:
     except ValueError:
         return None
     dds_name = demangle(parts[10])
-    return Token(kind, node.domain_id, node.zid, node.node_id, node.entity_id, node.enclave,
-                 node.namespace, node.node_name, topic=demangle(parts[9]),
-                 type_name=ros_type_name(dds_name) or dds_name, type_hash=demangle(parts[11]),
-                 qos=qos)
+    return replace(node, topic=demangle(parts[9]), type_name=ros_type_name(dds_name) or dds_name,
+                   type_hash=demangle(parts[11]), qos=qos)
 
 
 # --- GIDs ----------------------------------------------------------------------------------
