@@ -205,9 +205,27 @@ def test_qos_round_trip(qos):
 
 # --- liveliness tokens -------------------------------------------------------------------
 
+NAME = st.from_regex(r"[a-z][a-z0-9_]{0,11}", fullmatch=True)
+FQ_NAME = st.lists(NAME, min_size=1, max_size=3).map(lambda parts: "/" + "/".join(parts))
+NAMESPACE = st.one_of(st.just("/"), FQ_NAME)
+ZID = st.from_regex(r"[0-9a-f]{1,32}", fullmatch=True)
+TYPE = st.tuples(NAME, st.sampled_from(["msg", "srv"]), NAME).map("/".join)
+ENDPOINT_KINDS = st.sampled_from([k for k in EntityKind if k is not EntityKind.NODE])
+
+
 def test_graph_keyexpr():
     # liveliness_utils.cpp subscription_token
     assert rmw.graph_keyexpr(0) == "@ros2_lv/0/**"
+
+
+@given(ENDPOINT_KINDS, ZID, NAMESPACE, NAME, FQ_NAME, TYPE, QOSES)
+def test_keys_are_zenoh_key_expressions(kind, zid, namespace, node, topic, type_name, qos):
+    graph = zenoh.KeyExpr(rmw.graph_keyexpr(7))
+    for token in (rmw.node_token(7, zid, 0, namespace, node),
+                  rmw.entity_token(kind, 7, zid, 0, 1, namespace, node, topic, type_name,
+                                   STRING_HASH, qos)):
+        assert graph.intersects(zenoh.KeyExpr(token))
+    zenoh.KeyExpr(rmw.topic_key(7, topic, type_name, STRING_HASH))
 
 
 def test_node_token_golden():
@@ -289,14 +307,6 @@ def test_parse_token_refuses(key):
 def test_tokens_refuse_what_rmw_zenoh_could_not_parse(call):
     with pytest.raises(ValueError):
         call()
-
-
-NAME = st.from_regex(r"[a-z][a-z0-9_]{0,11}", fullmatch=True)
-FQ_NAME = st.lists(NAME, min_size=1, max_size=3).map(lambda parts: "/" + "/".join(parts))
-NAMESPACE = st.one_of(st.just("/"), FQ_NAME)
-ZID = st.from_regex(r"[0-9a-f]{1,32}", fullmatch=True)
-TYPE = st.tuples(NAME, st.sampled_from(["msg", "srv"]), NAME).map("/".join)
-ENDPOINT_KINDS = st.sampled_from([k for k in EntityKind if k is not EntityKind.NODE])
 
 
 @given(st.integers(0, 232), ZID, st.integers(0, 1 << 32), NAMESPACE, NAME, NAMESPACE)
