@@ -35,7 +35,7 @@ from zformation.nodes.robot import RobotNode
 from zformation.nodes.robot_core import Out
 from zformation.ros2 import msgs, rmw
 from zformation.ros2.frames import OdomFrame
-from zformation.ros2.graph import Node
+from zformation.ros2.graph import Graph
 
 START_QUERY_EVERY = 0.5  # s between two queries of the run's start, until it is known
 NEIGHBOUR_MARGIN = 0.15  # m around a neighbour's shared position that its scan points take
@@ -79,22 +79,23 @@ class Ros2Body:
         self.keys = {name: rmw.topic_key(domain, topic, self.types[name],
                                          msgs.type_hash(self.types[name]))
                      for name, topic in self.topics.items()}
-        self.graph = Node(domain, node.bus.zid, spec.namespace, f"zformation_robot_{self.id}")
+        self.graph = Graph(domain, node.bus.zid)
+        ros_node = self.graph.node(spec.namespace, f"zformation_robot_{self.id}")
         self.rings: dict[str, Pending] = {}
         listened = ["odom"] + (["scan"] if spec.scan else []) + (
             ["clock"] if spec.use_sim_time else [])
         for name in listened:
             self.rings[name] = self.bus.subscribe_ring(self.keys[name], 1)
         published = ["cmd_vel"] + (["tf"] if spec.tf else [])
-        self.writers = {name: self.graph.publisher(self.topics[name], self.types[name],
+        self.writers = {name: ros_node.publisher(self.topics[name], self.types[name],
                                                    msgs.type_hash(self.types[name]))
                         for name in published}
         for name in published:
             self.bus.publisher(self.keys[name])
         for name in listened:
-            self.graph.subscription(self.topics[name], self.types[name],
-                                    msgs.type_hash(self.types[name]))
-        for token in self.graph.tokens():
+            ros_node.subscription(self.topics[name], self.types[name],
+                                  msgs.type_hash(self.types[name]))
+        for token in self.graph.tokens:
             self.bus.token(token)
         fleet = node.fleet
         self.bus.subscribe(keys.run_key(fleet, "start"), node.inbox.sink(self._on_start))

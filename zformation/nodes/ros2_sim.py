@@ -29,7 +29,7 @@ from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
 from zformation.nodes.run_authority import RunAuthority
 from zformation.ros2 import msgs, rmw
-from zformation.ros2.graph import Node, Writer
+from zformation.ros2.graph import Graph, Writer
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.lidar import LidarSpec, scan_ranges
 from zformation.sim.world import World
@@ -42,11 +42,11 @@ END_GRACE = 0.3  # s between the "end" event and closing the session
 class SimRobot:
     """One simulated robot's ROS 2 side: its keys, writers and the latest command's time."""
 
-    def __init__(self, config: Config, rid: int, zid: str, node_id: int):
+    def __init__(self, config: Config, rid: int, graph: Graph):
         self.id = rid
         self.body = body = config.body_of(rid)
         self.cmd_type = body.cmd_type
-        self.node = Node(body.domain_id, zid, body.namespace, "zformation_sim", node_id)
+        self.node = graph.node(body.namespace, "zformation_sim")
         self.topics = {"odom": rmw.resolve(body.namespace, body.odom),
                        "cmd_vel": rmw.resolve(body.namespace, body.cmd_vel)}
         if body.scan:
@@ -74,13 +74,14 @@ class Ros2SimNode:
         self.world = World(config, rng)
         self.monitor = CollisionMonitor(config, self.world.obstacles)
         self.start_poses = self.world.poses.copy()
-        self.robots = {rid: SimRobot(config, rid, bus.zid, k)
-                       for k, rid in enumerate(config.ids)}
+        domain = config.body.domain_id
+        self.graph = Graph(domain, bus.zid)
+        self.robots = {rid: SimRobot(config, rid, self.graph) for rid in config.ids}
         self.lidar = LidarSpec(range_max=max(config.world.sensor_range, 10.0))
         self.sim_time = any(r.body.use_sim_time for r in self.robots.values())
-        self.clock_key = rmw.topic_key(config.body.domain_id, "/clock", msgs.CLOCK,
-                                       msgs.type_hash(msgs.CLOCK))
-        self.clock_writer = Writer(rmw.make_gid(self.clock_key))
+        self.clock_key = rmw.topic_key(domain, "/clock", msgs.CLOCK, msgs.type_hash(msgs.CLOCK))
+        self.clock_writer = self.graph.node("/", "zformation_clock").publisher(
+            "/clock", msgs.CLOCK, msgs.type_hash(msgs.CLOCK))
         self.inbox = Inbox()
         self.rejected = Rejections()
         self.alive: set[int] = set()
@@ -95,8 +96,8 @@ class Ros2SimNode:
             self.bus.subscribe(robot.keys["cmd_vel"], self.inbox.sink(self._cmd_of(robot)))
             for name in robot.writers:
                 self.bus.publisher(robot.keys[name])
-            for token in robot.node.tokens():
-                self.bus.token(token)
+        for token in self.graph.tokens:
+            self.bus.token(token)
         self.bus.watch_liveliness(keys.all_alive(self.fleet),
                                   self.inbox.liveliness_sink(self._liveliness))
         for leaf in ("truth", "obstacles", "events"):

@@ -1,0 +1,141 @@
+"""A robot process with a ROS 2 body (zformation/nodes/ros2_body.py), for real: this test
+is its robot (odometry in, cmd_vel out, a unicycle integrated from the commands) and the
+run's authority, over a real Zenoh router on loopback. The body's rules: commands only
+from odometry, a zero command when odometry stops and on SIGTERM, malformed and non-finite
+odometry counted and dropped, the node and its topics in the ROS 2 graph."""
+
+import math
+import signal
+import threading
+import time
+
+import pytest
+from fleet import CONFIGS, endpoint, zf
+
+from zformation.config import NetworkConfig
+from zformation.net import keys
+from zformation.net.endpoints import NetOptions
+from zformation.net.messages import RunStart
+from zformation.net.zenoh_session import Bus, zenoh_config
+from zformation.ros2 import msgs, rmw
+
+ROS2 = CONFIGS / "ros2_fig5.toml"
+
+
+def key(topic: str, type_name: str) -> str:
+    return rmw.topic_key(0, topic, type_name, msgs.type_hash(type_name))
+
+
+class Husky:
+    """Robot 0's driver: odometry at 50 Hz from a unicycle that follows cmd_vel."""
+
+    def __init__(self, bus: Bus):
+        self.bus, self.pose, self.cmd = bus, [0.0, 0.0, 0.0], (0.0, 0.0)
+        self.commands: list[msgs.Cmd] = []
+        self.publishing = threading.Event()
+        self.publishing.set()
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.odom_key = key("/robot0/odom", msgs.ODOMETRY)
+        bus.subscribe(key("/robot0/cmd_vel", msgs.TWIST_STAMPED), self._cmd)
+        self.thread = threading.Thread(target=self._drive, daemon=True)
+        self.thread.start()
+
+    def _cmd(self, _key: str, payload: bytes) -> None:
+        cmd = msgs.decode_cmd(payload, "TwistStamped")
+        with self.lock:
+            self.commands.append(cmd)
+            self.cmd = (cmd.v, cmd.omega)
+
+    def _drive(self) -> None:
+        dt = 0.02
+        while not self.stop.wait(dt):
+            with self.lock:
+                v, w = self.cmd
+            x, y, th = self.pose
+            self.pose = [x + v * dt * math.cos(th), y + v * dt * math.sin(th), th + w * dt]
+            if self.publishing.is_set():
+                self.bus.put(self.odom_key, msgs.encode_odometry(
+                    time.time_ns(), "odom", "base_link", tuple(self.pose), (v, w)))
+
+    def since(self, k: int) -> list[msgs.Cmd]:
+        with self.lock:
+            return list(self.commands[k:])
+
+
+@pytest.fixture
+def robot(free_port, processes):
+    """(robot process, its Husky, the test's bus) with the run started now."""
+    net = NetworkConfig(world_listen=(endpoint(free_port),))
+    with Bus(zenoh_config(net, NetOptions(), "router")) as bus:
+        run = RunStart(time.time() + 0.5, 60.0)
+        served = bus.serve(keys.run_key("ros2", "start"))
+        answering = threading.Event()
+
+        def answer() -> None:
+            while not answering.wait(0.05):
+                served.acknowledge(run.encode())
+
+        threading.Thread(target=answer, daemon=True).start()
+        husky = Husky(bus)
+        proc = processes.start(zf("robot", ROS2, "--id", "0", "--json", "--set",
+                                  f'network.world_listen=["{endpoint(free_port)}"]'), "robot")
+        try:
+            yield proc, husky, bus
+        finally:
+            answering.set()
+            husky.stop.set()
+            husky.thread.join()
+
+
+def test_the_body_drives_its_robot_stops_it_without_odometry_and_on_sigterm(robot):
+    proc, husky, bus = robot
+    proc.wait_line(r"the run starts at", 20)
+    deadline = time.monotonic() + 10
+    while not any(c.v > 0.05 for c in husky.since(0)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert any(c.v > 0.05 for c in husky.since(0)), husky.since(0)[-5:]
+    moved = math.hypot(*husky.pose[:2])
+    stamps = [c.stamp_ns for c in husky.since(0)]
+    assert all(abs(s - time.time_ns()) < 5e9 for s in stamps)  # wall-clock stamps
+    # odometry stops: after runtime.world_timeout (1 s) a zero command each tick, said once
+    husky.publishing.clear()
+    proc.wait_event("robot", "odometry", 10, silent=True)
+    k = len(husky.since(0))
+    time.sleep(0.5)
+    zeros = husky.since(k)
+    assert len(zeros) >= 5 and all((c.v, c.omega) == (0.0, 0.0) for c in zeros)
+    husky.publishing.set()
+    proc.wait_event("robot", "odometry", 10, silent=False)
+    assert math.hypot(*husky.pose[:2]) >= moved
+    # malformed and non-finite odometry: counted and dropped
+    for payload in (b"\x00\x01\x00\x00garbage", msgs.encode_odometry(
+            time.time_ns(), "odom", "base_link", (math.nan, 0.0, 0.0), (0.0, 0.0))):
+        husky.publishing.clear()
+        time.sleep(0.1)
+        bus.put(husky.odom_key, payload)
+        time.sleep(0.15)
+        husky.publishing.set()
+    time.sleep(0.3)
+    k = len(husky.since(0))
+    proc.popen.send_signal(signal.SIGTERM)
+    assert proc.wait(15) == 0
+    end = proc.wait_event("robot", "end", 5)
+    assert end["rejected"].get("cdr", 0) >= 1 and end["rejected"].get("non_finite", 0) >= 1
+    last = husky.since(k)[-1]
+    assert (last.v, last.omega) == (0.0, 0.0)  # the last word is a zero command
+
+
+def test_the_robot_is_a_ros2_node_with_its_topics_in_the_graph(robot):
+    proc, husky, bus = robot
+    proc.wait_line(r"the run starts at", 20)
+    tokens = [str(r.ok.key_expr) for r in bus._session.liveliness().get(
+        f"{rmw.ADMIN_SPACE}/0/**", timeout=2.0) if r.ok is not None]
+    parsed = [t for t in map(rmw.parse_token, tokens) if t is not None]
+    nodes = {(t.namespace, t.node_name) for t in parsed if t.kind == rmw.EntityKind.NODE}
+    assert nodes == {("/robot0", "zformation_robot_0")}
+    topics = {(t.kind, t.topic, t.type_name) for t in parsed if t.kind != rmw.EntityKind.NODE}
+    assert topics == {
+        (rmw.EntityKind.PUBLISHER, "/robot0/cmd_vel", msgs.TWIST_STAMPED),
+        (rmw.EntityKind.PUBLISHER, "/tf", msgs.TF_MESSAGE),
+        (rmw.EntityKind.SUBSCRIPTION, "/robot0/odom", msgs.ODOMETRY)}
