@@ -135,7 +135,7 @@ def _left_out(topic: str, schema_encoding: str, exported: set[str]) -> str | Non
     if schema_encoding != ROS2_SCHEMA_ENCODING:
         return "no known ROS 2 type (recorded untyped)"
     if topic in exported:
-        return f"the export writes {topic} itself (from the {TF_TOPIC} poses of the log)"
+        return f"the export writes its own {topic}, from the poses of the log"
     return None
 
 
