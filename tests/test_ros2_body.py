@@ -5,7 +5,9 @@ from odometry, a zero command when odometry stops and on SIGTERM, malformed and 
 odometry counted and dropped, the node and its topics in the ROS 2 graph."""
 
 import math
+import random
 import signal
+import struct
 import threading
 import time
 
@@ -63,9 +65,10 @@ class Husky:
             return list(self.commands[k:])
 
 
-@pytest.fixture
-def robot(free_port, processes):
-    """(robot process, its Husky, the test's bus) with the run started now."""
+@pytest.fixture(params=[()])
+def robot(request, free_port, processes):
+    """(robot process, its Husky, the test's bus) with the run started now; the param:
+    more --set arguments for the robot."""
     net = NetworkConfig(world_listen=(endpoint(free_port),))
     with Bus(zenoh_config(net, NetOptions(), "router")) as bus:
         run = RunStart(time.time() + 0.5, 60.0)
@@ -78,8 +81,10 @@ def robot(free_port, processes):
 
         threading.Thread(target=answer, daemon=True).start()
         husky = Husky(bus)
+        sets = [a for item in request.param for a in ("--set", item)]
         proc = processes.start(zf("robot", ROS2, "--id", "0", "--json", "--set",
-                                  f'network.world_listen=["{endpoint(free_port)}"]'), "robot")
+                                  f'network.world_listen=["{endpoint(free_port)}"]', *sets),
+                               "robot")
         try:
             yield proc, husky, bus
         finally:
@@ -139,3 +144,57 @@ def test_the_robot_is_a_ros2_node_with_its_topics_in_the_graph(robot):
         (rmw.EntityKind.PUBLISHER, "/robot0/cmd_vel", msgs.TWIST_STAMPED),
         (rmw.EntityKind.PUBLISHER, "/tf", msgs.TF_MESSAGE),
         (rmw.EntityKind.SUBSCRIPTION, "/robot0/odom", msgs.ODOMETRY)}
+
+
+def corpus(valid: bytes, rng: random.Random, n: int) -> list[bytes]:
+    """Malformed variants of a valid CDR payload: cut short, bits flipped, a lying length
+    or count, random bytes, another encapsulation."""
+    out = []
+    for k in range(n):
+        kind = k % 5
+        data = bytearray(valid)
+        if kind == 0:
+            data = data[:rng.randrange(0, len(data))]
+        elif kind == 1:
+            for _ in range(rng.randint(1, 8)):
+                data[rng.randrange(4, len(data))] ^= 1 << rng.randrange(8)
+        elif kind == 2:
+            at = rng.randrange(4, len(data) - 4) & ~3
+            data[at:at + 4] = struct.pack("<I", rng.choice((0xFFFFFFFF, 1 << 28, 7)))
+        elif kind == 3:
+            data = bytearray(rng.randbytes(rng.randrange(0, 2 * len(valid))))
+        else:
+            data[:4] = b"\x00\x00\x00\x00"  # big-endian CDR: not rmw_zenoh's
+        out.append(bytes(data))
+    return out
+
+
+@pytest.mark.parametrize("robot", [("body.scan=scan",)], indirect=True)
+def test_a_flood_of_malformed_odometry_and_scans_is_dropped_and_the_robot_goes_on(robot):
+    """Every tick decodes the latest odometry and scan only: what the flood put in front of
+    a tick is neither decoded nor counted; what a tick took is counted and dropped."""
+    proc, husky, bus = robot
+    proc.wait_line(r"the run starts at", 20)
+    rng = random.Random(18)
+    odom = msgs.encode_odometry(time.time_ns(), "odom", "base_link", (0.1, 0.0, 0.0), (0, 0))
+    scan = msgs.encode_scan(time.time_ns(), "base_link", -math.pi, math.tau / 360, 0.1, 10.0,
+                            [2.0] * 360)
+    scan_key = key("/robot0/scan", msgs.LASER_SCAN)
+    husky.publishing.clear()
+    for bad_odom, bad_scan in zip(corpus(odom, rng, 3000), corpus(scan, rng, 3000),
+                                  strict=True):
+        bus.put(husky.odom_key, bad_odom)
+        bus.put(scan_key, bad_scan)
+    bus.put(scan_key, b"\x00\x01\x00\x00")  # the last scan a tick takes: malformed too
+    time.sleep(0.2)
+    husky.publishing.set()
+    k = len(husky.since(0))
+    deadline = time.monotonic() + 10
+    while not any(c.v != 0.0 for c in husky.since(k)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert any(c.v != 0.0 for c in husky.since(k)), "no command once good odometry is back"
+    proc.popen.send_signal(signal.SIGTERM)
+    assert proc.wait(15) == 0
+    rejected = proc.wait_event("robot", "end", 5)["rejected"]
+    assert rejected.get("cdr", 0) >= 1, rejected
+    assert set(rejected) <= {"cdr", "non_finite", "bad_quaternion", "bad_scan"}, rejected
