@@ -201,11 +201,13 @@ def assert_denied_then_allowed(
 
 
 def make_certs(out: Path, *robot_ids: int) -> Path:
+    """The fleet's certificates, the ROS 2 drivers' (ros2-<id>) too."""
     subprocess.run(
         ["bash", str(MAKE_CERTS), str(out), "localhost", *map(str, robot_ids)],
         check=True,
         capture_output=True,
         timeout=60,
+        env={**os.environ, "ROS2": "1"},
     )
     return out
 
@@ -280,9 +282,10 @@ def fleet(certs: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fle
 
 
 def test_shipped_router_config_is_make_acl_output() -> None:
-    """router-tls.json5 is what make_acl.py writes for fleet 'paper' with robots 1..4."""
+    """router-tls.json5 is what make_acl.py writes for fleet 'paper' with robots 0..3 and
+    their ROS 2 bodies in domain 0."""
     generated = subprocess.run(
-        [sys.executable, str(MAKE_ACL), FLEET, str(len(ROBOT_IDS))],
+        [sys.executable, str(MAKE_ACL), FLEET, str(len(ROBOT_IDS)), "--ros2-domain", "0"],
         check=True,
         capture_output=True,
         text=True,
@@ -311,18 +314,23 @@ def test_acl_table() -> None:
             names = subjects[subject].get("cert_common_names") or ["*"]
             for rule_id in policy["rules"]:
                 rule = rules[rule_id]
-                assert rule["permission"] == "allow"
                 if "put" in rule["messages"] and "ingress" in rule["flows"]:
                     for name in names:
                         puts.setdefault(name, set()).update(rule["key_exprs"])
     expected = {
-        "world": {f"{ROOT}/robot/*/sense", f"{ROOT}/world/*"},
-        "operator": {f"{ROOT}/control/*"},
+        "world": {f"{ROOT}/robot/*/sense", f"{ROOT}/world/*", f"{ROOT}/run/start", "0/**",
+                  "@ros2_lv/0/**", "0/**/cmd_vel/**"},  # the last one denied
+        "operator": {f"{ROOT}/control/*", f"{ROOT}/run/start"},
     }
     for k in ROBOT_IDS:
+        own = {f"0/robot{k}/**", f"@ros2_lv/0/*/*/*/*/*/%robot{k}/**"}
         expected[f"robot-{k}"] = {f"{ROOT}/robot/{k}/{leaf}"
-                                  for leaf in ("state/**", "cmd", "links")}
+                                  for leaf in ("state/**", "cmd", "links")} | own | {"0/tf/**"}
+        expected[f"ros2-{k}"] = own | {f"0/robot{k}/cmd_vel/**"}  # the last one denied
     assert puts == expected  # in particular: no "*" (anyone) and no "recorder" may put
+    denied = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["permission"] == "deny"}
+    assert denied == {"ros2-world-no-cmd": ["0/**/cmd_vel/**"]} | {
+        f"ros2-{k}-no-cmd": [f"0/robot{k}/cmd_vel/**"] for k in ROBOT_IDS}
 
 
 @needs_openssl
@@ -459,6 +467,44 @@ def test_role_table(fleet: Fleet) -> None:
         # the sessions still open: one quiet time for every forged put
         forged = {(denied, f"forged-role{i}".encode())
                   for i, (_, denied, _) in enumerate(ROLE_CASES)}
+        assert not inbox.wait_for(lambda s: bool(forged & set(s)), QUIET), (
+            "a forgery was forwarded"
+        )
+
+
+# (certificate, key it must not put, key it may put): ROS 2 bodies in domain 0
+TWIST = "geometry_msgs::msg::dds_::TwistStamped_/RIHS01_x"
+ODOM = "nav_msgs::msg::dds_::Odometry_/RIHS01_y"
+ROS2_CASES = [
+    ("robot-1", f"0/robot2/cmd_vel/{TWIST}", f"0/robot1/cmd_vel/{TWIST}"),
+    ("robot-1", f"0/robot2/odom/{ODOM}", "0/tf/tf2_msgs::msg::dds_::TFMessage_/RIHS01_z"),
+    ("ros2-1", f"0/robot1/cmd_vel/{TWIST}", f"0/robot1/odom/{ODOM}"),
+    ("ros2-1", f"0/robot3/odom/{ODOM}", f"0/robot1/scan/{ODOM}"),
+    ("recorder", f"0/robot1/odom/{ODOM}", None),
+    ("world", f"0/robot1/cmd_vel/{TWIST}", f"0/robot3/odom/{ODOM}"),
+]
+
+
+@needs_openssl
+def test_ros2_role_table(fleet: Fleet) -> None:
+    """A robot commands its own ROS 2 body only; its driver (ros2-k) publishes its
+    odometry and scan but may not command it; the stand-in world drives every body."""
+    with (
+        session(client_config(fleet, "operator")) as watcher,
+        subscribed(watcher, "0/**") as inbox,
+        ExitStack() as stack,
+    ):
+        sessions = {cert: stack.enter_context(session(client_config(fleet, cert)))
+                    for cert in dict.fromkeys(cert for cert, _, _ in ROS2_CASES)}
+        for i, (cert, denied, allowed) in enumerate(ROS2_CASES):
+            if allowed is None:
+                sessions[cert].put(denied, f"forged-ros2-{i}".encode())
+                continue
+            sync(sessions[cert], allowed, inbox, f"ros2-{i}")
+            assert_denied_then_allowed(sessions[cert], inbox, denied, allowed, f"ros2-{i}",
+                                       quiet=False)
+        forged = {(denied, f"forged-ros2-{i}".encode())
+                  for i, (_, denied, _) in enumerate(ROS2_CASES)}
         assert not inbox.wait_for(lambda s: bool(forged & set(s)), QUIET), (
             "a forgery was forwarded"
         )

@@ -17,6 +17,10 @@
 #   recorder.crt  recorder.key    clientAuth, CN=recorder
 #   operator.crt  operator.key    clientAuth, CN=operator (may put control/*: impair, stop)
 #   robot-<id>.crt  robot-<id>.key  clientAuth, CN=robot-<id>
+#   ros2-<id>.crt  ros2-<id>.key    with ROS2=1: clientAuth, CN=ros2-<id>, for robot <id>'s own
+#                                 ROS 2 driver (a rmw_zenohd joining the router; make_acl.py
+#                                 --ros2-domain: it may publish in the robot's namespace, but
+#                                 not its cmd_vel)
 #
 # The router's access control matches these common names (deploy/tls/make_acl.py), so
 # the CN of a certificate *is* the role of whoever holds its key. Copy to each machine
@@ -28,7 +32,7 @@
 set -euo pipefail
 
 if [[ $# -lt 1 || "$1" == "-h" || "$1" == "--help" ]]; then
-    sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,30p' "$0" | sed 's/^# \{0,1\}//'
     if [[ $# -ge 1 ]]; then exit 0; else exit 2; fi
 fi
 
@@ -105,5 +109,6 @@ issue recorder recorder clientAuth
 issue operator operator clientAuth
 for id in "${robots[@]}"; do
     issue "robot-$id" "robot-$id" clientAuth
+    if [[ "${ROS2:-0}" == 1 ]]; then issue "ros2-$id" "ros2-$id" clientAuth; fi
 done
 chmod 644 "$out"/*.crt
