@@ -11,8 +11,9 @@ t0 + k / control.rate (plus the robot's phase in the period), so that every robo
 so its waypoints and plans, agree. At each tick the body reads the latest odometry (decoded
 only then, whatever its rate), puts the pose in the fleet's frame, finds the obstacles
 (the config's map within sensor range, or clusters of the laser scan), and hands the core a
-sense; the core's command goes out on cmd_vel, stamped with the wall clock or the robot's
-/clock. The world-bound rules are the body's: no command before odometry comes; odometry
+sense; the core's command goes out on cmd_vel only (not on zf/.../cmd: no world reads it,
+and the recorder logs cmd_vel), stamped with the wall clock or the robot's /clock. The
+world-bound rules are the body's: no command before odometry comes; odometry
 silent for runtime.world_timeout → a zero command every tick, said once, until it is back;
 a zero command when the node leaves (end, signal or error).
 """
@@ -97,9 +98,7 @@ class Ros2Body:
                                   msgs.type_hash(self.types[name]))
         for token in self.graph.tokens:
             self.bus.token(token)
-        fleet = node.fleet
-        self.bus.subscribe(keys.run_key(fleet, "start"), node.inbox.sink(self._on_start))
-        self.bus.publisher(keys.robot_key(fleet, self.id, "cmd"))
+        self.bus.subscribe(keys.run_key(node.fleet, "start"), node.inbox.sink(self._on_start))
         say(node.role, f"ROS 2 body: {self.topics['odom']} in, {self.topics['cmd_vel']} "
                        f"({spec.cmd_type}) out, domain {domain}"
                        + (f", obstacles from {self.topics['scan']}" if spec.scan else
@@ -215,7 +214,7 @@ class Ros2Body:
 
     # -- commands -------------------------------------------------------------------------
     def command(self, out: Out) -> None:
-        self.bus.put(keys.robot_key(self.node.fleet, self.id, "cmd"), out.payload)  # the log's
+        """The core's command, on cmd_vel only (the recorder logs it there)."""
         if out.cmd is not None:
             self._send_cmd(*out.cmd)
 
