@@ -22,6 +22,7 @@ from zformation.net.zenoh_session import Bus, zenoh_config
 from zformation.ros2 import msgs, rmw
 
 ROS2 = CONFIGS / "ros2_fig5.toml"
+SILENT = "silent"  # a robot fixture's param: no odometry from the start
 
 
 def key(topic: str, type_name: str) -> str:
@@ -68,7 +69,8 @@ class Husky:
 @pytest.fixture(params=[()])
 def robot(request, free_port, processes):
     """(robot process, its Husky, the test's bus) with the run started now; the param:
-    more --set arguments for the robot."""
+    more --set arguments for the robot, and SILENT for a Husky that publishes no odometry
+    until told to."""
     net = NetworkConfig(world_listen=(endpoint(free_port),))
     with Bus(zenoh_config(net, NetOptions(), "router")) as bus:
         run = RunStart(time.time() + 0.5, 60.0)
@@ -81,7 +83,9 @@ def robot(request, free_port, processes):
 
         threading.Thread(target=answer, daemon=True).start()
         husky = Husky(bus)
-        sets = [a for item in request.param for a in ("--set", item)]
+        if SILENT in request.param:
+            husky.publishing.clear()
+        sets = [a for item in request.param if item != SILENT for a in ("--set", item)]
         proc = processes.start(zf("robot", ROS2, "--id", "0", "--json", "--set",
                                   f'network.world_listen=["{endpoint(free_port)}"]', *sets),
                                "robot")
@@ -198,3 +202,46 @@ def test_a_flood_of_malformed_odometry_and_scans_is_dropped_and_the_robot_goes_o
     rejected = proc.wait_event("robot", "end", 5)["rejected"]
     assert rejected.get("cdr", 0) >= 1, rejected
     assert set(rejected) <= {"cdr", "non_finite", "bad_quaternion", "bad_scan"}, rejected
+
+
+@pytest.mark.parametrize("robot", [("body.use_sim_time=true",)], indirect=True)
+def test_with_use_sim_time_commands_are_stamped_on_the_robots_clock(robot):
+    """Gazebo's use_sim_time: the stamps follow /clock, which here stands at 1000 s and
+    goes on in steps of 10 ms (diff-drive controllers drop commands stamped too long ago)."""
+    proc, husky, bus = robot
+    clock_key = key("/clock", msgs.CLOCK)
+    sim_ns = 1000 * 10**9
+    proc.wait_line(r"the run starts at", 20)
+    k = len(husky.since(0))
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and len(husky.since(k)) < 40:
+        sim_ns += 10**7
+        bus.put(clock_key, msgs.encode_clock(sim_ns))
+        time.sleep(0.01)
+    stamps = [c.stamp_ns for c in husky.since(k)][10:]  # once /clock has come
+    assert stamps and all(1000 * 10**9 < s <= sim_ns for s in stamps), stamps[:5]
+    assert stamps == sorted(stamps)
+
+
+@pytest.mark.parametrize("robot", [(SILENT,)], indirect=True)
+def test_odometry_of_another_type_hash_never_matches_and_the_robot_says_so(robot):
+    """An Odometry of another ROS distribution's definition is another key: the robot
+    never hears it, sends no command, and warns naming the key it listens on."""
+    proc, husky, bus = robot
+    other = husky.odom_key.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.wait(0.02):
+            bus.put(other, msgs.encode_odometry(time.time_ns(), "odom", "base_link",
+                                                (0.0, 0.0, 0.0), (0.0, 0.0)))
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        line = proc.wait_line(r"no odometry on /robot0/odom after 1 s", 20).string
+    finally:
+        stop.set()
+        thread.join()
+    assert husky.odom_key in line and "type hash" in line
+    assert all((c.v, c.omega) == (0.0, 0.0) for c in husky.since(0))

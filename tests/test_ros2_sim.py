@@ -157,3 +157,18 @@ def test_the_scan_sees_the_obstacle_where_it_stands(stand_in):
     beam = int(np.argmin(np.abs(np.angle(np.exp(1j * (scan.angles - bearing))))))
     assert scan.ranges[beam] == pytest.approx(math.hypot(1.5, 0.6) - 0.3, abs=0.05)
     assert np.isinf(scan.ranges).any()  # open space: no return
+
+
+def test_with_use_sim_time_the_stand_in_publishes_clock_and_stamps_on_it(stand_in):
+    sim, bus = stand_in("body.use_sim_time=true")
+    run = RunStart.decode(wait_start(bus))
+    time.sleep(max(0.0, run.t0 - time.time()) + 0.5)
+    clock = bus.subscribe_ring(key("/clock", msgs.CLOCK), 1)
+    odom = bus.subscribe_ring(key("/robot3/odom", msgs.ODOMETRY), 1)
+    first = msgs.decode_clock(latest(clock)[1])
+    time.sleep(0.5)
+    later = msgs.decode_clock(latest(clock)[1])
+    stamped = msgs.decode_odometry(latest(odom)[1]).stamp_ns
+    assert 0 < first < later < 10 * 10**9  # simulated seconds since the run's start
+    assert 0.2e9 < later - first < 1.0e9
+    assert abs(stamped - later) < 0.2e9

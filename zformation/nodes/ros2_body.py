@@ -131,7 +131,7 @@ class Ros2Body:
             self.core.done = True
             return [self.core.link_report()]
         self._take_odometry()
-        if self.odom_pose is None or self._odometry_silent():
+        if self._odometry_silent():
             self._send_cmd(0.0, 0.0)
             return []
         if not self.core.world_alive:
