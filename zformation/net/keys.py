@@ -5,8 +5,8 @@ from __future__ import annotations
 from zformation.net.cells import Cell
 
 
-def robot_key(fleet: str, robot_id: int, leaf: str) -> str:
-    """zf/<fleet>/robot/<id>/<leaf>, leaf in sense, cmd, links."""
+def robot_key(fleet: str, robot_id: int | str, leaf: str) -> str:
+    """zf/<fleet>/robot/<id>/<leaf>, leaf in sense, cmd, links (id "*": every robot's)."""
     return f"zf/{fleet}/robot/{robot_id}/{leaf}"
 
 

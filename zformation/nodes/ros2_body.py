@@ -131,12 +131,13 @@ class Ros2Body:
             self.core.done = True
             return [self.core.link_report()]
         self._take_odometry()
-        if self._odometry_silent():
+        silent = self._odometry_silent()  # before the first odometry too: it warns
+        pose = self.odom_pose
+        if silent or pose is None:
             self._send_cmd(0.0, 0.0)
             return []
         if not self.core.world_alive:
             self.core.on_world(True)  # odometry and the run's start: the body is up
-        pose = self.odom_pose
         sense = Sense(self.id, tick, tick / self.rate, pose, self._obstacles(pose), "realtime")
         feed = self.node.feed
         if feed.ring:

@@ -54,13 +54,17 @@ class ViewNode:
         return 0
 
     def _serve(self) -> None:
-        feed = self.bus.subscribe_ring(keys.fleet_prefix(self.fleet), RING_CAPACITY)
+        """Only what the viewer decodes: the world's truth, obstacles and events, and the
+        robots' link reports (their senses, states and commands would fill the ring)."""
+        feeds = [self.bus.subscribe_ring(keys.world_key(self.fleet, "*"), RING_CAPACITY),
+                 self.bus.subscribe_ring(keys.robot_key(self.fleet, "*", "links"),
+                                         RING_CAPACITY)]
         self.bus.watch_liveliness(keys.alive_key(self.fleet, "world"), self.inbox.liveliness)
         say("view", f"waiting for fleet {self.fleet} (no world yet)")
         viewer = Viewer(self.config)
         statics = Deadline(STATICS_EVERY)
         while not self.stop.is_set():
-            batch = feed.drain()
+            batch = [sample for feed in feeds for sample in feed.drain()]
             for key, payload in batch:
                 self._publish(viewer.take(key, time.time_ns(), payload))
             item = self.inbox.get(0.0 if batch else IDLE_WAIT)
