@@ -71,7 +71,6 @@ class RobotCore:
         self.stale_senses = 0
         self.delivered = 0  # states that reached us, from any cell we listen to
         self.world_alive = False
-        self.peers: set[int] = set()  # robots whose token we see (real time forgets the rest)
         self.done = False
         pose = next(r.pose for r in config.robots if r.id == robot_id)
         self.cells = self._subscription(pose)  # where we listen, before any sense
@@ -212,11 +211,8 @@ class RobotCore:
     def on_peer(self, robot_id: int, alive: bool) -> list[Out]:
         """A robot's token came or went. Lockstep needs none of this (the world's member
         list is the only truth); real time forgets a robot that left."""
-        if alive:
-            self.peers.add(robot_id)
-            return []
-        self.peers.discard(robot_id)
-        self.receiver.forget(robot_id)
+        if not alive:
+            self.receiver.forget(robot_id)
         return []
 
     def on_world(self, alive: bool) -> None:
