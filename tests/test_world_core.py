@@ -4,6 +4,7 @@ clock. Nothing here waits: time is what a test sets."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 import math
 from pathlib import Path
 
@@ -168,15 +169,22 @@ def test_tokens_of_unknown_robots_and_other_roles():
 
 
 # -- lockstep -----------------------------------------------------------------------------
-def test_lockstep_senses_list_the_members_in_each_cell_window():
-    core, _, out, _ = started()
-    side = CONFIG.runtime.cell_side(CONFIG.control.interaction_range)
-    sensed = senses(out)
-    cell = {rid: cells.pose_cell(s.pose, CONFIG.control.offset, side) for rid, s in sensed.items()}
+@pytest.mark.parametrize("far", [False, True])  # robot 3 far away from the others, or not
+def test_lockstep_senses_list_the_members_in_each_cell_window(far):
+    cfg = CONFIG
+    if far:
+        cfg = dataclasses.replace(cfg, robots=tuple(
+            dataclasses.replace(r, pose=(20.0, 20.0, 0.0)) if r.id == 3 else r
+            for r in cfg.robots))
+    core = WorldCore(cfg, "lockstep", FakeClock())
+    sensed = senses(join(core, *IDS))
+    side = cfg.runtime.cell_side(cfg.control.interaction_range)
+    cell = {rid: cells.pose_cell(s.pose, cfg.control.offset, side) for rid, s in sensed.items()}
     for rid, s in sensed.items():
         assert s.tick == 0 and s.t == 0.0 and s.clock == "lockstep"
         assert s.members == tuple(j for j in IDS if cells.hears(cell[rid], cell[j]))
-        assert rid in s.members
+    assert [sensed[rid].members for rid in IDS] == (
+        [(0, 1, 2), (0, 1, 2), (0, 1, 2), (3,)] if far else [IDS] * 4)
 
 
 def test_lockstep_advances_once_every_member_commanded_and_holds_the_commands():
