@@ -380,10 +380,13 @@ def test_impairs_are_events_and_bad_ones_are_counted():
 
 
 # -- the lockstep world with four robot cores: the batch run -------------------------------
-def test_lockstep_world_and_robot_cores_in_process_equal_the_batch_run(tmp_path):
+@pytest.mark.parametrize("links", [(), ("links.loss=0.2", 'links.delay="100ms"',
+                                         'links.jitter="20ms"')], ids=["perfect", "impaired"])
+def test_lockstep_world_and_robot_cores_in_process_equal_the_batch_run(tmp_path, links):
     """WorldCore and four RobotCores exchanging their messages in memory, in the order a
-    router delivers them, compute exactly the batch run's truth."""
-    cfg = config("scenario.duration=3")
+    router delivers them, compute exactly the batch run's truth (over impaired links too:
+    delays in simulated time)."""
+    cfg = config("scenario.duration=3", *links)
     clock = FakeClock()
     world = WorldCore(cfg, "lockstep", clock)
     robots = {rid: RobotCore(cfg, rid, clock) for rid in cfg.ids}
