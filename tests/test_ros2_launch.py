@@ -5,12 +5,11 @@ Gazebo stand-in and four robot processes with ROS 2 bodies, in real time for the
 through each robot's LaserScan. The log holds the ROS 2 topics, typed."""
 
 import pytest
+from fleet import CONFIGS, net_set, zf
 from mcap.reader import make_reader
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.runlog import read_run_log
-
-from fleet import CONFIGS, net_set, zf
 
 ROS2 = CONFIGS / "ros2_fig5.toml"
 

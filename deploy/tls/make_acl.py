@@ -29,9 +29,9 @@ subjects), so this script writes one subject and one rule per robot.  Policy
   ``robot-k`` may put only under its namespace (``D/robot<k>/**``: its cmd_vel) and on
   ``D/tf/**``, and declare graph tokens only for nodes in its namespace
   (``@ros2_lv/D/*/*/*/*/*/%robot<k>/**``); ``world`` (the Gazebo stand-in) may put
-  ``D/**`` but no cmd_vel, and declare any graph token of the domain; ``ros2-k`` (robot k's own ROS 2
-  driver, e.g. a Husky's rmw_zenohd, if it connects here with a certificate of that
-  name) may put and declare tokens under robot k's namespace but never its cmd_vel
+  ``D/**`` but no cmd_vel, and declare any graph token of the domain; ``ros2-k``
+  (robot k's own ROS 2 driver, e.g. a Husky's rmw_zenohd, if it connects here with a
+  certificate of that name) may put and declare tokens under robot k's namespace but never its cmd_vel
   (an explicit deny, which wins over the allow);
 * anything else (other queries, deletes, other keys, other prefixes) is denied.
 
