@@ -31,8 +31,8 @@ subjects), so this script writes one subject and one rule per robot.  Policy
   (``@ros2_lv/D/*/*/*/*/*/%robot<k>/**``); ``world`` (the Gazebo stand-in) may put
   ``D/**`` but no cmd_vel, and declare any graph token of the domain; ``ros2-k``
   (robot k's own ROS 2 driver, e.g. a Husky's rmw_zenohd, if it connects here with a
-  certificate of that name) may put and declare tokens under robot k's namespace but never its cmd_vel
-  (an explicit deny, which wins over the allow);
+  certificate of that name) may put and declare tokens under robot k's namespace but
+  never its cmd_vel (an explicit deny, which wins over the allow);
 * anything else (other queries, deletes, other keys, other prefixes) is denied.
 
 The rules bind at the router, on messages from (ingress) and to (egress) its clients, so
