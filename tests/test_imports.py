@@ -137,3 +137,16 @@ def test_the_rule_sees_every_import():
     assert ("zformation.config", "zformation.net.links") in EDGES
     assert ("zformation.cli", "zformation.nodes.launch") in EDGES  # function-level
     assert ("zformation.net.zenoh_session", "zformation.net.endpoints") in EDGES
+
+
+def test_the_cores_and_the_batch_path_load_no_zenoh():
+    """WorldCore, RobotCore and the batch simulation are pure: importing them (and all
+    they import) loads no Zenoh, so their rules run and are tested without a network."""
+    import subprocess
+    import sys
+
+    code = ("import sys, zformation.nodes.world_core, zformation.nodes.robot_core, "
+            "zformation.sim.batch; print(sorted(m for m in sys.modules if 'zenoh' in m))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"

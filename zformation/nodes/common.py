@@ -9,7 +9,6 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -66,23 +65,6 @@ class Inbox:
             return self._queue.get_nowait()
         except queue.Empty:
             return None
-
-
-class Rejections:
-    """Malformed or unexpected messages, counted by reason and dropped."""
-
-    def __init__(self) -> None:
-        self.counts: Counter[str] = Counter()
-
-    def add(self, reason: str) -> None:
-        self.counts[reason] += 1
-
-    @property
-    def total(self) -> int:
-        return sum(self.counts.values())
-
-    def to_dict(self) -> dict[str, int]:
-        return dict(sorted(self.counts.items()))
 
 
 def stop_event() -> threading.Event:

@@ -44,7 +44,8 @@ from zformation.net.messages import (
 from zformation.net.plan_message import PlanMessage
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
-from zformation.nodes.common import Deadline, Inbox, Rejections, say
+from zformation.nodes.common import Deadline, Inbox, say
+from zformation.nodes.core_kit import Rejections
 from zformation.runlog import RunLogWriter
 from zformation.viz.viewer import Viewer, write_log
 

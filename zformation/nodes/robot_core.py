@@ -14,7 +14,6 @@ or 20), once the policy says the states it needs are there.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -27,19 +26,12 @@ from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
 from zformation.net.receiver import Receiver, report_due
-from zformation.nodes.common import Rejections
+from zformation.nodes.core_kit import Clock, Rejections
 
 M = TypeVar("M")
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state ...
 RESEND_MAX = 2.0  # ... and the wait doubles up to this: a slow tick is not a lost message
 FUTURE_TICKS = 2  # states (lockstep) and senses (real time) at most this many ticks ahead
-
-
-class Clock:
-    """Monotonic seconds for timers, wall seconds for state stamps: the real ones."""
-
-    monotonic = staticmethod(time.monotonic)
-    wall = staticmethod(time.time)
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,8 @@ from zformation.net.messages import Event, MessageError, Truth, encode_obstacles
 from zformation.net.plan_message import first_plan
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
-from zformation.nodes.common import Deadline, Inbox, Item, Rejections, say, sync_with_recorder
+from zformation.nodes.common import Deadline, Inbox, Item, say, sync_with_recorder
+from zformation.nodes.core_kit import Rejections
 from zformation.nodes.run_authority import RunAuthority
 from zformation.ros2 import msgs, rmw
 from zformation.ros2.graph import Graph, Writer

@@ -18,7 +18,7 @@ from zformation.net import keys
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Inbox, Item, say, sync_with_recorder
-from zformation.nodes.robot_core import Clock
+from zformation.nodes.core_kit import Clock
 from zformation.nodes.world_core import Put, WorldCore
 
 END_GRACE = 0.3  # s between the "end" event and closing the session

@@ -41,8 +41,7 @@ from zformation.net.messages import (
     encode_obstacles,
 )
 from zformation.net.plan_message import first_plan
-from zformation.nodes.common import Rejections
-from zformation.nodes.robot_core import Clock
+from zformation.nodes.core_kit import Clock, Rejections
 from zformation.sim.collisions import CollisionMonitor
 from zformation.sim.world import Reading, World
 
