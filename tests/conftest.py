@@ -250,17 +250,25 @@ def processes():
         procs.cleanup()
 
 
+# The batch runs of the scenario tests skip the viewer channels: they are a third to half of
+# a long run's time, and what those tests read (raw channels, metrics) is the same without
+# them (test_viewer.py::test_the_viewer_channels_leave_the_raw_channels_as_they_are); the
+# viewer channels themselves are tested in test_viewer.py.
+NO_VIEWER = "viewer.enabled=false"
+
+
 @pytest.fixture(scope="session")
 def run(tmp_path_factory):
-    """run(name, *overrides) -> (config, log, metrics) of configs/<name>.toml, each batch
-    run done once per test session (the modules share them: treat them as read-only)."""
+    """run(name, *overrides) -> (config, log, metrics) of configs/<name>.toml (without the
+    viewer channels: NO_VIEWER), each batch run done once per test session (the modules
+    share them: treat them as read-only)."""
     configs = Path(__file__).resolve().parents[1] / "configs"
     cache: dict[tuple[str, ...], tuple] = {}
 
     def _run(name: str, *overrides: str):
         key = (name, *overrides)
         if key not in cache:
-            config = load_config(configs / f"{name}.toml", list(overrides))
+            config = load_config(configs / f"{name}.toml", [NO_VIEWER, *overrides])
             path = tmp_path_factory.mktemp(name) / "run.mcap"
             run_batch(config, path)
             log = read_run_log(path)

@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from conftest import NO_VIEWER
+
 from zformation.config import load_config
 from zformation.net.messages import Event, MessageError
 from zformation.runlog import RunLog, read_run_log
@@ -59,10 +61,11 @@ def wait_listening(port: int, timeout: float) -> None:
 
 def batch_log(directory: Path, sets: list[str], name: str = "batch.mcap") -> RunLog:
     """The batch run of paper_fig5 with `sets` (``["--set", "KEY=VALUE", ...]``), as
-    `zformation sim` runs it but in this process, read back."""
+    `zformation sim` runs it but in this process and without the viewer channels (the
+    reference runs are compared on their raw channels: conftest.NO_VIEWER), read back."""
     assert sets[::2] == ["--set"] * (len(sets) // 2) and len(sets) % 2 == 0, sets
     out = directory / name
-    run_batch(load_config(FIG5, sets[1::2]), out)
+    run_batch(load_config(FIG5, [NO_VIEWER, *sets[1::2]]), out)
     return read_run_log(out)
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import NO_VIEWER
 from scipy.optimize import brentq
 
 from zformation.config import load_config
@@ -109,7 +110,7 @@ def test_same_config_and_seed_give_a_byte_identical_log(tmp_path):
 
 def test_local_view_path_equals_vectorised_path(tmp_path):
     """Each robot's RobotController (what a robot process runs) gives the fleet's run."""
-    config = load_config(CONFIGS / "paper_fig5.toml", ["scenario.duration=20"])
+    config = load_config(CONFIGS / "paper_fig5.toml", [NO_VIEWER, "scenario.duration=20"])
     run_batch(config, tmp_path / "fleet.mcap")
     run_batch(config, tmp_path / "local.mcap", local=True)
     fleet = read_run_log(tmp_path / "fleet.mcap").poses

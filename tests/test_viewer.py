@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from zformation.analysis.metrics import compute_metrics, judged_pairs, pair_distances
 from zformation.config import load_config, parse_config
-from zformation.runlog import read_run_log
+from zformation.runlog import read_raw, read_run_log
 from zformation.sim.batch import run_batch
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -229,11 +229,25 @@ def test_link_reports_become_plot_channels(tmp_path):
             assert entry["age_max"] == stats["age_max"] >= 0.05
 
 
-def test_viewer_disabled_writes_only_raw_channels(tmp_path):
-    config = load_config(FIG5, ["scenario.duration=1", "viewer.enabled=false"])
-    run_batch(config, tmp_path / "raw.mcap")
-    viewer, raw = read_log(tmp_path / "raw.mcap")
-    assert not viewer and raw
+@pytest.mark.parametrize(("config_path", "overrides", "leaf"), [
+    (FIG5, ["scenario.duration=3", "links.loss=0.2", "links.delay=0.05",
+            'links.corrupt="10%"'], "/links"),
+    (CONFIGS / "planner_fig5.toml", ["scenario.duration=3"], "/plan"),
+], ids=["fig5-impaired", "planner_fig5"])
+def test_the_viewer_channels_leave_the_raw_channels_as_they_are(tmp_path, config_path,
+                                                                overrides, leaf):
+    """viewer.enabled = false writes no viewer channel, and every raw message (topic, log
+    time, bytes) is the one of the run with them: what the scenario tests read of their
+    runs, which skip the viewer channels (conftest.NO_VIEWER), does not depend on them."""
+    raw = {}
+    for enabled in ("true", "false"):
+        out = tmp_path / f"{enabled}.mcap"
+        run_batch(load_config(config_path, [*overrides, f"viewer.enabled={enabled}"]), out)
+        viewer, _ = read_log(out)
+        assert bool(viewer) == (enabled == "true"), sorted(viewer)
+        raw[enabled] = read_raw(out).messages
+    assert any(topic.endswith(leaf) for topic in raw["true"]), sorted(raw["true"])
+    assert raw["true"] == raw["false"]
 
 
 @pytest.mark.slow
