@@ -212,14 +212,48 @@ def running_fleet(processes, port: int, sets: list[str], clock: str, ticks: int,
         yield world, robots, obs
 
 
+# A `zformation robot` whose interpreter has loaded its modules and waits for SIGUSR1 to run
+# cli.main with its arguments: a robot that rejoins a lockstep run a fraction of a second
+# after it is told to, instead of an interpreter's start-up later, so that the run can be
+# short without racing the rejoin (the robot is the same; only its imports come first).
+WARM_ROBOT = r"""
+import signal
+import sys
+
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR1})
+import zformation.nodes.robot  # noqa: E402,F401  (what cli.main loads for `robot`)
+from zformation.cli import main  # noqa: E402
+
+print("warm", flush=True)
+signal.sigwait({signal.SIGUSR1})
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def start_warm_robot(processes, args: list[str], name: str):
+    """A robot process started now, which runs `args` (``robot ...``) once `go` is called."""
+    proc = processes.start([sys.executable, "-c", WARM_ROBOT, *map(str, args)], name)
+
+    def go() -> None:
+        proc.wait_line(r"^warm$", STARTUP, stream="stdout")
+        proc.popen.send_signal(signal.SIGUSR1)
+
+    return proc, go
+
+
 @pytest.mark.parametrize("clock", ["lockstep", pytest.param("realtime", marks=pytest.mark.slow)])
 def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
     """SIGKILL robot 1: the world logs it gone within 1 s and freezes its pose, the others
-    go on; a new `zformation robot --id 1` joins again and moves; the run completes."""
+    go on; a new `zformation robot --id 1` joins again and moves; the run completes.
+    (Lockstep runs 20 s of simulated time in about 4 s here; the new robot is started
+    before the kill and told to run after it: start_warm_robot.)"""
     victim = 1
-    duration = 40 if clock == "lockstep" else 10
+    duration = 20 if clock == "lockstep" else 10
     sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
+    rejoined, rejoin = start_warm_robot(processes, ["robot", FIG5, "--id", victim, *sets],
+                                        "robot again")
     with running_fleet(processes, free_port, sets, clock, 40) as (world, robots, obs):
+        rejoined.wait_line(r"^warm$", STARTUP, stream="stdout")
         killed_at = time.monotonic()
         robots[victim].popen.kill()
         world.wait_event("world", "left", 10, robot=victim)
@@ -229,7 +263,7 @@ def test_killed_robot_is_stopped_and_rejoins(processes, free_port, clock):
         assert robots[victim].wait(5) == -signal.SIGKILL
         obs.wait_tick(round(left.t * RATE) + 12, STARTUP)  # let it stand still a while
 
-        rejoined = processes.start(zf("robot", FIG5, "--id", victim, *sets), "robot again")
+        rejoin()
         joined_at, joined = obs.wait_event("joined", STARTUP, rid=victim, after=killed_at)
         with obs.cond:
             frozen_ticks = [t for _, t in obs.truths if left.t + DT - 1e-9 <= t.t <= joined.t]
@@ -307,7 +341,11 @@ def test_killed_world_robots_wait_then_resume_with_a_new_world(processes, free_p
     assert max(noticed.values()) <= DETECT, noticed
 
 
+@pytest.mark.slow
 def test_killed_world_robots_exit_cleanly_when_told_to(processes, free_port):
+    """runtime.on_world_lost = "exit": in `-m slow`; that every robot notices a killed world
+    within 1 s is tested quick, with the default "wait", by
+    test_killed_world_robots_wait_then_resume_with_a_new_world[lockstep-10]."""
     sets = ["--set", "scenario.duration=30", "--set", "runtime.on_world_lost=exit",
             *net_set(free_port)]
     with running_fleet(processes, free_port, sets, "lockstep", 30, router=True) as (
@@ -380,7 +418,10 @@ def test_killed_recorder_leaves_a_truncated_file_that_analyze_reads(processes, f
     assert lost_wall <= 1.5, (lost_sim, lost_wall)
 
 
-def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path):
+def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path,
+                                                  zformation_main):
+    """SIGTERM the launcher of a real-time run: every child is gone and the file is
+    finalised, which `analyze` (in this process: what it reads is the file) says."""
     from mcap.reader import make_reader
 
     sets = ["--set", "scenario.duration=30", *net_set(free_port)]
@@ -396,12 +437,12 @@ def test_sigterm_to_launch_gives_a_finalised_file(processes, free_port, tmp_path
     assert code in (0, 130), launch.text()
     for role, pid in pids.items():
         assert not pid_alive(pid), f"{role} (pid {pid}) outlived the launcher"
-    text = subprocess.run(zf("analyze", out), capture_output=True, text=True, timeout=60)
-    assert text.returncode == 0, text.stderr
-    assert "truncated" not in text.stdout, text.stdout
-    as_json = subprocess.run(zf("analyze", out, "--json"), capture_output=True, text=True,
-                             timeout=60)
-    assert json.loads(as_json.stdout)["truncated"] is False
+    code, text, err = zformation_main("analyze", out)
+    assert code == 0, err
+    assert "truncated" not in text, text
+    code, as_json, err = zformation_main("analyze", out, "--json")
+    assert code == 0, err
+    assert json.loads(as_json)["truncated"] is False
     with open(out, "rb") as f:
         assert make_reader(f).get_summary() is not None
     log = read_run_log(out)
@@ -967,54 +1008,83 @@ def test_recorder_reports_what_it_rejected(processes, free_port, tmp_path):
     assert sum(reasons.values()) == len(MALFORMED), reasons
 
 
-def test_world_rejects_impairs_with_an_invalid_change(processes, free_port):
-    """An impair whose change the robots would reject is not logged as a link change."""
-    sets = ["--set", "scenario.duration=30", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
-    wait_listening(free_port, STARTUP)
-    key = f"zf/{FLEET}/control/impair"
-    with Observer(free_port) as obs:
-        obs.wait_connected()
-        for i in IDS:
-            processes.start(zf("robot", FIG5, "--id", i, *sets), f"robot {i}")
-        obs.wait_event("start", STARTUP)
-        for change in ({"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1},
-                       {"delay": -1.0}, {"loss": float("nan")}):
-            obs.bus.put(key, _p({"v": 1, "links": None, "change": change}))
-        obs.bus.put(key, _p({"v": 1, "links": None, "change": {"clear": True}}))  # a marker
-        obs.wait_for("the marker's impair event", lambda: any(
-            e.kind == "impair" and e.detail.get("change") == {"clear": True}
-            for _, e in obs.events), STARTUP)
-        logged = [e.detail.get("change") for _, e in obs.events if e.kind == "impair"]
-    assert logged == [{"clear": True}], f"invalid link changes logged: {logged}"
-    assert "bogus" not in world.text(), world.text()
-
-
+BAD_CHANGES = ({"loss": 1.5}, {"distribution": "cauchy"}, {"bogus": 1}, {"delay": -1.0},
+               {"loss": float("nan")})
+MARKER_CHANGE = {"clear": True}  # a valid impair, put after the bad ones
 FORGED_AHEAD = {1: 10**6, 2: 30}  # robot -> ticks ahead of the world's: far, near
 
 
-def test_forged_sense_from_the_future_is_rejected(processes, free_port):
+@dataclass
+class InjectedRun:
+    """A lockstep run into which an observer put bad impairs, then forged senses."""
+
+    impairs: list[dict | None]  # the changes of the impair events the observer saw
+    forged_at: int  # the world's tick the forged senses were made from
+    end: Event  # the world's end event
+    world_code: int
+    world_text: str
+    robot_codes: dict[int, int]
+    robot_ends: dict[int, dict]  # each robot's `end` status event
+
+
+@pytest.fixture(scope="module")
+def injected_run() -> InjectedRun:
+    """One lockstep run of paper_fig5 (10 s), world and robots 0..3 started by hand, watched
+    by an Observer, which puts, once the run has started, impairs whose change the robots
+    would reject and a valid one (MARKER_CHANGE), then, once that is logged, senses for
+    robots 1 and 2 from FORGED_AHEAD ticks ahead of the world's newest truth. The tests
+    below share it: each of them needs a fleet running, none what the other put in."""
+    port = pick_free_port()
+    sets = ["--set", "scenario.duration=10", *net_set(port)]
+    procs = Processes()
+    try:
+        world = procs.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
+        wait_listening(port, STARTUP)
+        key = f"zf/{FLEET}/control/impair"
+        with Observer(port) as obs:
+            obs.wait_connected()
+            robots = {i: procs.start(zf("robot", FIG5, "--id", i, "--json", *sets),
+                                     f"robot {i}") for i in IDS}
+            obs.wait_event("start", STARTUP)
+            for change in BAD_CHANGES:
+                obs.bus.put(key, _p({"v": 1, "links": None, "change": change}))
+            obs.bus.put(key, _p({"v": 1, "links": None, "change": MARKER_CHANGE}))
+            obs.wait_for("the marker's impair event", lambda: any(
+                e.kind == "impair" and e.detail.get("change") == MARKER_CHANGE
+                for _, e in obs.events), STARTUP)
+            with obs.cond:
+                impairs = [e.detail.get("change") for _, e in obs.events if e.kind == "impair"]
+            _, truth = obs.wait_tick(max(20, obs.last_tick()), STARTUP)
+            for rid, ahead in FORGED_AHEAD.items():
+                tick = truth.tick + ahead
+                forged = Sense(rid, tick, tick * DT, pose_of(truth, rid), (), "lockstep", IDS)
+                obs.bus.put(f"zf/{FLEET}/robot/{rid}/sense", forged.encode())
+            obs.wait_tick(truth.tick + 60, 8.0)
+            _, end = obs.wait_event("end", 60)
+        world_code = world.wait(30)
+        robot_codes = {rid: robot.wait(30) for rid, robot in robots.items()}
+        return InjectedRun(impairs, truth.tick, end, world_code, world.text(), robot_codes,
+                           {rid: robot_end(robot, rid) for rid, robot in robots.items()})
+    finally:
+        procs.cleanup()
+
+
+def test_world_rejects_impairs_with_an_invalid_change(injected_run):
+    """An impair whose change the robots would reject is not logged as a link change."""
+    assert injected_run.impairs == [MARKER_CHANGE], (
+        f"invalid link changes logged: {injected_run.impairs}")
+    assert "bogus" not in injected_run.world_text, injected_run.world_text
+
+
+def test_forged_sense_from_the_future_is_rejected(injected_run):
     """A sense from far (robot 1) or not so far (robot 2) ahead of the world is counted and
     dropped, and the lockstep run completes."""
-    sets = ["--set", "scenario.duration=8", *net_set(free_port)]
-    world = processes.start(zf("world", FIG5, "--clock", "lockstep", *sets), "world")
-    wait_listening(free_port, STARTUP)
-    with Observer(free_port) as obs:
-        obs.wait_connected()
-        robots = {i: processes.start(zf("robot", FIG5, "--id", i, "--json", *sets),
-                                     f"robot {i}") for i in IDS}
-        _, truth = obs.wait_tick(20, STARTUP)
-        for rid, ahead in FORGED_AHEAD.items():
-            tick = truth.tick + ahead
-            forged = Sense(rid, tick, tick * DT, pose_of(truth, rid), (), "lockstep", IDS)
-            obs.bus.put(f"zf/{FLEET}/robot/{rid}/sense", forged.encode())
-        obs.wait_tick(truth.tick + 60, 8.0)
-        _, end = obs.wait_event("end", 60)
-    assert end.detail["completed"] is True
-    assert world.wait(30) == 0
+    assert injected_run.end.detail["completed"] is True
+    assert injected_run.world_code == 0
+    assert injected_run.robot_codes == dict.fromkeys(IDS, 0), injected_run.robot_codes
     for rid in FORGED_AHEAD:
-        assert robots[rid].wait(30) == 0
-        assert robot_end(robots[rid], rid)["rejected"].get("future_tick", 0) >= 1, rid
+        rejected = injected_run.robot_ends[rid]["rejected"]
+        assert rejected.get("future_tick", 0) >= 1, (rid, injected_run.forged_at, rejected)
 
 
 def _log_with(tmp_path: Path, source: Path, extra: list[tuple[str, bytes]]) -> Path:
