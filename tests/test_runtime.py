@@ -318,101 +318,138 @@ def test_readme_subscriber_decodes_every_robot_state(launched_run):
 
 
 # -- 4. robots joining by hand, a robot leaving ---------------------------------------------
-def test_robot_started_by_hand_joins_the_run(processes, free_port, tmp_path):
-    sets = ["--set", "scenario.duration=10", "--set", "runtime.join_timeout=20",
-            *net_set(free_port)]
-    out = tmp_path / "run.mcap"
-    world, recorder, robots = start_fleet(processes, out, sets, free_port, robots=(0, 1, 2))
-    for i in (0, 1, 2):
-        world.wait_event("world", "joined", STARTUP, robot=i)
-    assert world.popen.poll() is None
-    assert "start" not in [e["event"] for e in world.events()], "started without robot 3"
+@dataclass
+class HandRun:
+    """One lockstep run of paper_fig5 (10 s), every process started by hand: world (with a
+    join timeout of 20 s), recorder, robots 0..2, robot 3 once the world has the others;
+    robot LEAVER SIGTERMed at tick LEAVE_AT (half way), seen by a client of our own."""
 
-    robots[3] = processes.start(zf("robot", FIG5, "--id", 3, *sets), "robot 3")
-    world.wait_event("world", "joined", STARTUP, robot=3)
-    world.wait_event("world", "start", STARTUP, robots=list(IDS))
-    assert world.wait(60) == 0, world.text()
-    end = world.wait_event("world", "end", 1)
-    assert end["completed"] and end["t"] == pytest.approx(10.0) and end["ticks"] == 10 * RATE
-    for i, robot in robots.items():
-        assert robot.wait(20) == 0, (i, robot.text())
-    assert recorder.wait(20) == 0, recorder.text()
+    started_early: bool  # a "start" among the world's events before robot 3 was started
+    world_alive_early: bool  # the world still running then
+    joined_at_start: list[int]  # the world's start event: its robots
+    codes: dict[str, int]  # exit status of every process
+    tails: dict[str, list[str]]  # the last lines of their stderr
+    world_end: dict  # the world's end status event
+    left_status: dict  # the world's "left" status event
+    run: object  # RunLog
+    batch: object  # RunLog
 
-    run = read_run_log(out)
-    ticks = int(10 * RATE)
+
+LEAVER, LEAVE_AT, HAND_DURATION = 2, 100, 10
+
+
+@pytest.fixture(scope="module")
+def hand_run(tmp_path_factory) -> HandRun:
+    tmp = tmp_path_factory.mktemp("by-hand")
+    port = pick_free_port()
+    sets = ["--set", f"scenario.duration={HAND_DURATION}", "--set", "runtime.join_timeout=20",
+            *net_set(port)]
+    out = tmp / "run.mcap"
+    procs = Processes()
+    try:
+        world, recorder, robots = start_fleet(procs, out, sets, port, robots=(0, 1, 2))
+        for i in (0, 1, 2):
+            world.wait_event("world", "joined", STARTUP, robot=i)
+        world_alive_early = world.popen.poll() is None
+        started_early = "start" in [e["event"] for e in world.events()]
+
+        robots[3] = procs.start(zf("robot", FIG5, "--id", 3, *sets), "robot 3")
+        world.wait_event("world", "joined", STARTUP, robot=3)
+        start = world.wait_event("world", "start", STARTUP)
+
+        ticks: queue.Queue[int] = queue.Queue()  # truth, seen by a client of our own
+
+        def on_truth(key: str, payload: bytes) -> None:
+            with contextlib.suppress(MessageError):
+                ticks.put(Truth.decode(payload).tick)
+
+        network = NetworkConfig(world_listen=(endpoint(port),))
+        with Bus(zenoh_config(network, NetOptions(mode="client"), "test")) as bus:
+            bus.subscribe(f"zf/{FLEET}/world/truth", on_truth)
+            deadline = time.monotonic() + STARTUP
+            tick = -1
+            while tick < LEAVE_AT:
+                assert time.monotonic() < deadline, f"no truth beyond tick {tick}"
+                with contextlib.suppress(queue.Empty):
+                    tick = max(tick, ticks.get(timeout=max(0.0, deadline - time.monotonic())))
+            os.kill(robots[LEAVER].pid, signal.SIGTERM)
+
+        left = world.wait_event("world", "left", 10, robot=LEAVER)  # within 10 s, or it fails
+        codes = {"world": world.wait(60)}  # no deadlock waiting for the leaver's commands
+        codes.update({f"robot {i}": robot.wait(20) for i, robot in robots.items()})
+        codes["recorder"] = recorder.wait(20)
+        tails = {p.name: p.text().splitlines()[-5:] for p in procs.children}
+        return HandRun(started_early, world_alive_early, start["robots"], codes, tails,
+                       world.wait_event("world", "end", 1), left, read_run_log(out),
+                       batch_log(tmp, sets))
+    finally:
+        procs.cleanup()
+
+
+def test_robot_started_by_hand_joins_the_run(hand_run):
+    r = hand_run
+    assert r.codes == dict.fromkeys(r.codes, 0), (r.codes, r.tails)
+    assert r.world_alive_early
+    assert not r.started_early, "started without robot 3"
+    assert r.joined_at_start == list(IDS)
+    end = r.world_end
+    assert end["completed"] and end["t"] == pytest.approx(HAND_DURATION)
+    assert end["ticks"] == HAND_DURATION * RATE
+
+    run = r.run
+    ticks = int(HAND_DURATION * RATE)
     np.testing.assert_array_equal(run.ticks, np.arange(ticks + 1))
     assert run.ids == IDS and not np.isnan(run.poses).any()
     events = events_of(run)
     assert sorted(e.id for e in events if e.kind == "joined") == list(IDS)
     assert [e.detail.get("robots") for e in events if e.kind == "start"] == [list(IDS)]
-    # every robot took part from tick 0, so this is still the batch trajectory
-    assert_same_trajectory(run, batch_log(tmp_path, sets))
+    # every robot took part from tick 0, so this is the batch trajectory until one left
+    left = next(e for e in events if e.kind == "left")
+    before = run.times < left.t
+    assert before.sum() >= LEAVE_AT, (left.t, before.sum())
+    np.testing.assert_array_equal(run.ticks[before], r.batch.ticks[before])
+    np.testing.assert_allclose(run.times[before], r.batch.times[before], rtol=0, atol=1e-9)
+    gap = np.abs(run.poses[before, :, :2] - r.batch.poses[before, :, :2]).max()
+    assert gap <= TRAJECTORY_TOL, f"differs from batch by {gap:.3g} m before t = {left.t}"
 
 
-def test_robot_that_exits_is_noticed_and_lockstep_goes_on(processes, free_port, tmp_path):
-    duration, leaver = 10, 2
-    sets = ["--set", f"scenario.duration={duration}", *net_set(free_port)]
-    out = tmp_path / "run.mcap"
-    world, recorder, robots = start_fleet(processes, out, sets, free_port)
-    world.wait_event("world", "start", STARTUP, robots=list(IDS))
+def test_robot_that_exits_is_noticed_and_lockstep_goes_on(hand_run):
+    """(The run of test_robot_started_by_hand...: robot LEAVER SIGTERMed half way.)"""
+    r = hand_run
+    assert r.codes == dict.fromkeys(r.codes, 0), (r.codes, r.tails)
+    assert r.left_status["t"] < HAND_DURATION, r.left_status
+    end = r.world_end
+    assert end["completed"] and end["t"] == pytest.approx(HAND_DURATION)
 
-    # a few ticks of truth first, seen by a client of our own
-    ticks: queue.Queue[int] = queue.Queue()
-
-    def on_truth(key: str, payload: bytes) -> None:
-        with contextlib.suppress(MessageError):
-            ticks.put(Truth.decode(payload).tick)
-
-    network = NetworkConfig(world_listen=(endpoint(free_port),))
-    with Bus(zenoh_config(network, NetOptions(mode="client"), "test")) as bus:
-        bus.subscribe(f"zf/{FLEET}/world/truth", on_truth)
-        deadline = time.monotonic() + STARTUP
-        tick = -1
-        while tick < 20:
-            assert time.monotonic() < deadline, f"no truth beyond tick {tick}"
-            try:
-                tick = max(tick, ticks.get(timeout=max(0.0, deadline - time.monotonic())))
-            except queue.Empty:
-                continue
-        os.kill(robots[leaver].pid, signal.SIGTERM)
-
-    world.wait_event("world", "left", 10, robot=leaver)  # within 10 s, or it fails
-    assert robots[leaver].wait(10) == 0, robots[leaver].text()
-    assert world.wait(60) == 0, world.text()  # no deadlock waiting for robot 2's commands
-    end = world.wait_event("world", "end", 1)
-    assert end["completed"] and end["t"] == pytest.approx(duration)
-    for i, robot in robots.items():
-        assert robot.wait(20) == 0, (i, robot.text())
-    assert recorder.wait(20) == 0, recorder.text()
-
-    run = read_run_log(out)
-    n_ticks = int(duration * RATE)
+    run = r.run
+    n_ticks = int(HAND_DURATION * RATE)
     np.testing.assert_array_equal(run.ticks, np.arange(n_ticks + 1))
     events = events_of(run)
     left = [e for e in events if e.kind == "left"]
-    assert [e.id for e in left] == [leaver], events
-    assert 0.0 < left[0].t < duration
+    assert [e.id for e in left] == [LEAVER], events
+    assert 0.0 < left[0].t < HAND_DURATION
     end = [e for e in events if e.kind == "end"]
     assert len(end) == 1 and end[0].detail["completed"] is True
     assert end[0].detail["ticks"] == n_ticks
     # the world stopped the robot that left: it stays where it was
-    col = run.ids.index(leaver)
+    col = run.ids.index(LEAVER)
     after = run.times >= left[0].t + 2.0 / RATE
     assert after.sum() > 10
     still = run.poses[after, col]
     np.testing.assert_allclose(still, np.broadcast_to(still[-1], still.shape), atol=1e-12)
-    others = [run.ids.index(i) for i in IDS if i != leaver]
+    others = [run.ids.index(i) for i in IDS if i != LEAVER]
     moved = np.linalg.norm(run.poses[-1, others, :2] - run.poses[after][0, others, :2], axis=1)
     assert (moved > 0.05).all(), "the others should go on moving"
 
 
 # -- bad starts --------------------------------------------------------------------------------
-def test_world_without_robots_gives_up_with_a_clear_message(processes, free_port):
-    world = processes.start(zf("world", FIG5, "--set", "runtime.join_timeout=1",
-                               *net_set(free_port)), "world")
-    code = world.wait(30)
+def test_world_without_robots_gives_up_with_a_clear_message(zformation_main, free_port):
+    """In this process (cli.main): a world that opens its session, waits, and says why it
+    gives up; the process would add only an interpreter's start."""
+    code, _, err = zformation_main("world", FIG5, "--set", "runtime.join_timeout=1",
+                                   *net_set(free_port))
     assert code != 0
-    assert "no robot joined" in world.text(), world.text()
+    assert "no robot joined" in err, err
 
 
 def test_robot_with_an_unknown_id_exits_2_naming_the_option(processes, free_port):
