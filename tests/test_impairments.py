@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import pick_free_port
+from conftest import NO_VIEWER, pick_free_port
 from fleet import FIG5, FLEET, IDS, endpoint, events_of, launched, net_set, zf
 
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
@@ -51,9 +51,10 @@ def sets_of(overrides: list[str]) -> list[str]:
 
 
 def batch(tmp_path: Path, name: str, overrides: list[str]) -> RunLog:
-    """A batch run of paper_fig5 in this process (no network), read back from its MCAP."""
+    """A batch run of paper_fig5 in this process (no network), read back from its MCAP;
+    without the viewer channels, as the scenario tests' runs (conftest.NO_VIEWER)."""
     out = tmp_path / f"{name}.mcap"
-    run_batch(load_config(FIG5, overrides), out)
+    run_batch(load_config(FIG5, [NO_VIEWER, *overrides]), out)
     return read_run_log(out)
 
 
@@ -149,7 +150,12 @@ def test_batch_diagnostics_report_the_configured_loss_and_delay(tmp_path):
         assert st["age_mean"] >= DELAY - Z * JITTER / math.sqrt(delivered), (name, st)
 
 
+@pytest.mark.slow
 def test_lockstep_diagnostics_and_truth_equal_the_batch_run(processes, tmp_path):
+    """A launch of seven processes in lockstep, 10 s of impaired links (7-8 s here): in
+    `-m slow`, with the other impaired lockstep runs below. The quick suite keeps its parts:
+    lockstep launches equal batch (test_runtime.py, clean links), and the batch run's
+    diagnostics report the configured impairments (test_batch_diagnostics_report...)."""
     overrides = ["scenario.duration=10", *IMPAIRED]
     run = lockstep(processes, tmp_path, "lockstep", overrides)
     reference = batch(tmp_path, "batch", overrides)
@@ -172,13 +178,13 @@ def test_lockstep_equals_batch_when_ages_reach_the_neighbour_timeout(processes, 
 
 
 # -- 2. no links, no formation; 30 % loss still forms -------------------------------------
-def test_total_loss_prevents_the_formation_and_30_percent_loss_does_not(tmp_path):
+def test_total_loss_prevents_the_formation_and_30_percent_loss_does_not(run, tmp_path):
     """Criterion: with every robot-to-robot link at 100 % loss a robot never hears of the
     others, so each one drives its own offset point onto the goal: the robots collapse on
     it (every final inter-distance below one robot diameter, collisions) and every side or
     diagonal is more than 1 m off the clean run's. With 30 % random loss every final side
     and diagonal stays within FORMED_BAND of the clean run's, with no collision."""
-    clean = compute_metrics(batch(tmp_path, "clean", []))
+    _, _, clean = run("paper_fig5")  # the session's clean run (test_scenarios.py's too)
     assert clean.collisions == 0 and clean.links is None
     diameter = 2.0 * load_config(FIG5).world.robot_radius
     assert min(clean.final_distances.values()) > 2.0 * diameter  # a formation, not a heap
@@ -346,7 +352,7 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     out = tmp_path / "sweep"
     done = subprocess.run(zf("sweep", FIG5, "--delay", "0,0.2s", "--loss", "0,50%", "--seeds", "1",
                              "--compensation", "none,extrapolate", "--workers", "2",
-                             "--out", out, "--set", "scenario.duration=10",
+                             "--out", out, "--set", "scenario.duration=5",
                              *net_set(pick_free_port())),
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
