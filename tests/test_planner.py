@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from conftest import NO_VIEWER
 from fleet import net_set, zf
 
 from zformation.analysis.metrics import compute_metrics
@@ -42,7 +43,20 @@ def plans_of(log) -> list[PlanMessage]:
 # --- the scenarios, without and with the planner ---------------------------------------------
 
 
-@pytest.mark.parametrize("name", PASSABLE)
+# Each case is a full run of 80-120 s of simulated time (2-4 s here); the quick suite keeps
+# one of each kind and `-m slow` runs the others. Without the planner, planner_fig5 shows the
+# law alone stopping short of an obstacle on its way; unknown_u without the planner is
+# u_trap's run (`known` only changes the planner's map: the first 90 s are equal to the bit),
+# and test_unknown_obstacle_is_passed... shows the U trapping a fleet that does not replan.
+# With the planner, planner_fig5 and unknown_u (planned round the U once it is on the map:
+# test_unknown_obstacle_is_passed...) stay quick.
+SLOW = pytest.mark.slow
+WITHOUT = [pytest.param(n, marks=SLOW) if n != "planner_fig5" else n for n in PASSABLE]
+WITH = [pytest.param(n, marks=SLOW) if n in ("planner_dead_ahead", "planner_u_trap") else n
+        for n in PASSABLE]
+
+
+@pytest.mark.parametrize("name", WITHOUT)
 def test_without_the_planner_the_fleet_stalls_metres_short(run, name):
     """Measured: planner_fig5 6.49 m, dead_ahead 10.18 m, u_trap and unknown_u 8.43 m."""
     _, _, m = run(name, "planner.kind=none")
@@ -51,7 +65,7 @@ def test_without_the_planner_the_fleet_stalls_metres_short(run, name):
     assert m.plans is None
 
 
-@pytest.mark.parametrize("name", PASSABLE)
+@pytest.mark.parametrize("name", WITH)
 def test_with_the_planner_the_fleet_reaches_the_goal_without_collision(run, name):
     """Measured: barycentre error 0.20 m everywhere (the centres sit l = 0.2 m behind the
     offset points at the goal); min clearance 0.79-0.88 m; shape distortion 0.08-0.25 m."""
@@ -74,7 +88,13 @@ def test_unknown_obstacle_is_passed_after_a_replan_that_puts_it_on_the_map(run):
     assert later[0].obstacles == config.obstacles and len(later[0].points) > 2
     assert later[0].t > config.planner.stall_time
     assert m.barycenter_error < GOAL_TOL
-    # without replanning (a stall time longer than the run) the plan leads into the U
+
+
+@pytest.mark.slow
+def test_without_a_replan_the_unknown_u_holds_the_fleet(run):
+    """A stall time longer than the run: the first plan leads into the U and the fleet stays
+    there (another full run of 120 s: `-m slow`; the quick suite has planner_fig5 stalling
+    without the planner, and the replan that gets out of the U, above)."""
     _, _, stuck = run("planner_unknown_u", "planner.stall_time=1000")
     assert stuck.barycenter_error > STALL
 
@@ -101,25 +121,29 @@ def test_kind_none_written_out_leaves_the_paper_run_bit_for_bit(tmp_path):
     logs = []
     for n, path in enumerate((CONFIGS / "paper_fig5.toml", explicit)):
         out = tmp_path / f"{n}.mcap"
-        run_batch(load_config(path, ["scenario.duration=20"]), out)
+        run_batch(load_config(path, [NO_VIEWER, "scenario.duration=20"]), out)
         logs.append(read_run_log(out))
     np.testing.assert_array_equal(logs[0].poses, logs[1].poses)
     assert logs[0].config == logs[1].config  # the same resolved config in the log
     assert not any(t.endswith("/plan") for t in logs[1].raw.messages)
 
 
-def test_per_robot_planners_equal_the_batch_fleet_through_a_replan(tmp_path):
+def test_per_robot_planners_equal_the_batch_fleet_through_a_replan(run, tmp_path):
     """Each robot's own RobotController (``local=True``) plans, follows and replans from its
-    local view; they agree with the vectorised fleet's single planner."""
-    config = load_config(CONFIGS / "planner_unknown_u.toml", ["scenario.duration=40"])
-    logs = []
-    for local in (False, True):
-        out = tmp_path / f"{local}.mcap"
-        run_batch(config, out, local=local)
-        logs.append(read_run_log(out))
-    assert [p.cause for p in plans_of(logs[1])] == ["start", "replan"]
-    assert plans_of(logs[0]) == plans_of(logs[1])
-    np.testing.assert_allclose(logs[0].poses, logs[1].poses, rtol=0, atol=1e-9)
+    local view; for 40 s, past the replan at 24.5 s, they agree with the vectorised fleet's
+    single planner: the session's full run of planner_unknown_u (a run's first 40 s do not
+    depend on its duration)."""
+    config, fleet, _ = run("planner_unknown_u")
+    out = tmp_path / "local.mcap"
+    run_batch(load_config(CONFIGS / "planner_unknown_u.toml",
+                          [NO_VIEWER, "scenario.duration=40"]), out, local=True)
+    local = read_run_log(out)
+    ticks = len(local.ticks)
+    assert ticks == 40 * config.control.rate + 1
+    assert [p.cause for p in plans_of(local)] == ["start", "replan"]
+    assert [p for p in plans_of(fleet) if p.t <= 40.0] == plans_of(local)
+    np.testing.assert_array_equal(fleet.ticks[:ticks], local.ticks)
+    np.testing.assert_allclose(fleet.poses[:ticks], local.poses, rtol=0, atol=1e-9)
 
 
 # --- agreement from shared information -------------------------------------------------------
