@@ -15,11 +15,27 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from zformation.config import load_config
+from zformation.control.formation import template_offsets
 from zformation.control.unicycle import offset_point
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml")
                    if not p.stem.startswith("planner_"))  # those: tests/test_planner.py
+# The long scenarios (100-160 s of simulated time, 2-4 s each here, 9 and 16 robots) run with
+# `-m slow`. The quick suite keeps a run of every other config: the square (paper_fig5's
+# fleet, square_fig5 with its waypoint, square_corridor), hexagon7, grid16 and ros2_fig5;
+# test_every_template_puts_neighbours_spacing_apart checks the circle, wedge and grid
+# templates in this process.
+LONG = {"circle16", "grid9_field", "waypoints", "wedge_polygon"}
+
+
+def params(names: list[str]) -> list:
+    return [pytest.param(n, marks=pytest.mark.slow) if n in LONG else n for n in names]
+
+
+TEMPLATES = [n for n in SCENARIOS
+             if load_config(CONFIGS / f"{n}.toml").formation.is_template]
 
 
 def final_offset_points(config, log) -> np.ndarray:
@@ -86,7 +102,7 @@ def test_square_fig5_keeps_its_shape_better_than_paper_fig5_while_passing(run):
 # --- every scenario ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", params(SCENARIOS))
 def test_scenario_ends_at_its_goal_without_collision(run, name):
     """Barycentre at the goal: the offset points' barycentre where the goal pulls balance
     (``saturation_shift``, 0 but for the wedge), the centres' within l + 0.1 m of that:
@@ -125,13 +141,43 @@ def test_larger_template_is_held_within_5_percent_of_the_spacing(run, name):
     assert m.template_error < 2.0 * config.control.offset
 
 
-def test_template_scenarios_converge_on_offset_points(run):
+@pytest.mark.parametrize("name", params(TEMPLATES))
+def test_template_scenarios_converge_on_offset_points(run, name):
     """Every template scenario ends with its pairs at the template distances (offset points)."""
-    for name in SCENARIOS:
-        config, log, _ = run(name)
-        if config.formation.shape is None and not config.formation.offsets:
-            continue
-        assert pair_errors(config, log).max() < 0.05 * config.formation.spacing, name
+    config, log, _ = run(name)
+    assert config.formation.is_template
+    assert pair_errors(config, log).max() < 0.05 * config.formation.spacing, name
+
+
+@pytest.mark.parametrize(("shape", "n"), [("square", 4), ("line", 5), ("wedge", 5),
+                                          ("wedge", 8), ("circle", 16), ("circle", 3),
+                                          ("grid", 9), ("grid", 16), ("grid", 7),
+                                          ("hexagon", 7), ("hexagon", 19)])
+def test_every_template_puts_neighbours_spacing_apart(shape, n):
+    """n distinct offsets, none closer than the spacing, each with a neighbour at exactly the
+    spacing, and the graph of those neighbour pairs connected (the shape is one body)."""
+    spacing = 1.7
+    offsets = template_offsets(shape, n, spacing)
+    assert offsets.shape == (n, 2)
+    dist = np.linalg.norm(offsets[:, None] - offsets[None], axis=-1) + np.diag(np.full(n, np.inf))
+    assert dist.min() == pytest.approx(spacing)
+    neighbours = np.isclose(dist, spacing)
+    assert neighbours.any(axis=1).all(), offsets
+    reached, frontier = {0}, [0]
+    while frontier:
+        frontier = [j for i in frontier for j in np.flatnonzero(neighbours[i]) if j not in reached]
+        reached.update(frontier)
+    assert reached == set(range(n)), (shape, n, offsets)
+    if shape == "circle":  # on one circle round the origin
+        radii = np.linalg.norm(offsets, axis=1)
+        np.testing.assert_allclose(radii, radii[0])
+        np.testing.assert_allclose(offsets.mean(axis=0), 0.0, atol=1e-12)
+    if shape == "wedge":  # the apex first, the arms 45° behind it, mirror images
+        np.testing.assert_array_equal(offsets[0], 0.0)
+        assert (offsets[1:, 0] < 0).all()
+        np.testing.assert_allclose(np.abs(offsets[1:, 1]), -offsets[1:, 0])
+        pairs = (n - 1) // 2  # robots 1 and 2, 3 and 4, ...: one on each arm
+        np.testing.assert_allclose(offsets[1:2 * pairs:2], offsets[2:2 * pairs + 1:2] * [1, -1])
 
 
 # --- validation ------------------------------------------------------------------------------
