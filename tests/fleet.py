@@ -76,3 +76,16 @@ def events_of(log: RunLog) -> list[Event]:
         with contextlib.suppress(MessageError):
             out.append(Event.decode(data))
     return out
+
+
+class FakeClock:
+    """The time a test sets, for the pure cores: monotonic and wall seconds."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def wall(self) -> float:
+        return 1e9 + self.now

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from fleet import FIG5
+from fleet import FIG5, FakeClock
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,19 +19,6 @@ from zformation.nodes.robot_core import RESEND_AFTER, RobotCore
 CONFIG = load_config(FIG5)
 SIDE = CONFIG.runtime.cell_side(CONFIG.control.interaction_range)
 OFFSET = CONFIG.control.offset
-
-
-class FakeClock:
-    """The time a test sets: monotonic and wall seconds."""
-
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def wall(self) -> float:
-        return 1e9 + self.now
 
 
 def pose_of(rid: int) -> tuple[float, float, float]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet import FIG5, FLEET, IDS
+from fleet import FIG5, FLEET, IDS, FakeClock
 
 from zformation.config import load_config
 from zformation.net import cells, keys
@@ -33,17 +33,6 @@ RATE = CONFIG.control.rate
 DT = 1.0 / RATE
 EVENTS = keys.world_key(FLEET, "events")
 TRUTH = keys.world_key(FLEET, "truth")
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def wall(self) -> float:
-        return 1e9 + self.now
 
 
 def config(*sets: str):

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -38,6 +40,7 @@ from zformation.ros2 import msgs, rmw
 from zformation.ros2.frames import OdomFrame
 from zformation.ros2.graph import Graph
 
+M = TypeVar("M")
 START_QUERY_EVERY = 0.5  # s between two queries of the run's start, until it is known
 NEIGHBOUR_MARGIN = 0.15  # m around a neighbour's shared position that its scan points take
 
@@ -149,28 +152,28 @@ class Ros2Body:
         return outs
 
     def _take_odometry(self) -> None:
-        latest = self.rings["odom"].drain()
-        if "clock" in self.rings:
-            for _, payload in self.rings["clock"].drain()[-1:]:
-                try:
-                    self.sim_ns = msgs.decode_clock(payload)
-                except MessageError as exc:
-                    self.core.rejected.add(exc.reason)
-        if "scan" in self.rings:
-            for _, payload in self.rings["scan"].drain()[-1:]:
-                try:
-                    self.scan = msgs.decode_scan(payload)
-                except MessageError as exc:
-                    self.core.rejected.add(exc.reason)
+        """The latest odometry (and /clock, scan) that came since the last tick, decoded;
+        what came before it in the ring is neither decoded nor counted."""
+        sim_ns = self._latest("clock", msgs.decode_clock)
+        self.sim_ns = sim_ns if sim_ns is not None else self.sim_ns
+        self.scan = self._latest("scan", msgs.decode_scan) or self.scan
+        odom = self._latest("odom", msgs.decode_odometry)
+        if odom is not None:
+            self.odom_at = self.core.clock.monotonic()
+            self.odom_pose = self.frame.shared(odom.pose) if self.frame else odom.pose
+
+    def _latest(self, name: str, decode: Callable[[bytes], M]) -> M | None:
+        """The newest sample of ring `name` decoded, or None (none came, no such ring, or
+        malformed: counted by its reason)."""
+        ring = self.rings.get(name)
+        latest = ring.drain()[-1:] if ring is not None else []
         if not latest:
-            return
+            return None
         try:
-            odom = msgs.decode_odometry(latest[-1][1])
+            return decode(latest[0][1])
         except MessageError as exc:
             self.core.rejected.add(exc.reason)
-            return
-        self.odom_at = self.core.clock.monotonic()
-        self.odom_pose = self.frame.shared(odom.pose) if self.frame else odom.pose
+            return None
 
     def _odometry_silent(self) -> bool:
         """Odometry that has not come for runtime.world_timeout: said once, and again when
