@@ -60,6 +60,16 @@ class Inbox:
         except queue.Empty:
             return None
 
+    def handle_until(self, until: Deadline, done: Callable[[], bool] | None = None) -> None:
+        """Call the handler of every item that comes until the deadline (what has come
+        already, once it has passed), or until done() becomes true."""
+        while done is None or not done():
+            item = self.get(until.left()) if not until.passed() else self.get_nowait()
+            if item is None:
+                return
+            if item.handler is not None:
+                item.handler(item)
+
     def get_nowait(self) -> Item | None:
         try:
             return self._queue.get_nowait()

@@ -151,14 +151,6 @@ class Ros2SimNode:
         """The robots' clock: the simulated one with use_sim_time, else the wall."""
         return int(round(self.world.t * 1e9)) if self.sim_time else time.time_ns()
 
-    def drain(self, until: Deadline) -> None:
-        while True:
-            item = self.inbox.get(until.left()) if not until.passed() else self.inbox.get_nowait()
-            if item is None:
-                return
-            if item.handler is not None:
-                item.handler(item)
-
     # -- the run --------------------------------------------------------------------------
     def wait_for_fleet(self) -> bool:
         """Until every robot (and the recorder, if expected) is up, or join_timeout; in the
@@ -169,7 +161,7 @@ class Ros2SimNode:
             if self.alive >= want and (self.recorder_alive or not self.expect_recorder):
                 return True
             self.publish_odometry()
-            self.drain(Deadline(0.05))
+            self.inbox.handle_until(Deadline(0.05))
         return bool(self.alive)
 
     def run(self) -> int:
@@ -234,7 +226,7 @@ class Ros2SimNode:
 
     def drain_until(self, moment: float) -> None:
         self.authority.answer()
-        self.drain(Deadline(moment - time.monotonic()))
+        self.inbox.handle_until(Deadline(moment - time.monotonic()))
 
     def timeout_commands(self) -> None:
         now = time.monotonic()

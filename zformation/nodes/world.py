@@ -172,13 +172,7 @@ class WorldNode:
         self.stopped_by_watchdog.discard(cmd.id)
 
     def drain(self, until: Deadline, done: Callable[[], bool] | None = None) -> None:
-        """Handle inbox items until the deadline, or until done() becomes true."""
-        while done is None or not done():
-            item = self.inbox.get(until.left()) if not until.passed() else self.inbox.get_nowait()
-            if item is None:
-                return
-            if item.handler is not None:
-                item.handler(item)
+        self.inbox.handle_until(until, done)
 
     # -- the run --------------------------------------------------------------------------
     def wait_for_fleet(self) -> bool:
