@@ -550,8 +550,14 @@ def test_liveliness_through_the_router(fleet: Fleet) -> None:
             token = robot3.liveliness().declare_token(f"{ROOT}/alive/robot/3")
             try:
                 assert alive.wait(TIMEOUT), "robot-3's liveliness token did not reach the world"
-                replies = list(world.liveliness().get(f"{ROOT}/alive/**", timeout=TIMEOUT))
-                keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+                # A get is answered from the router's token table, which a loaded machine may
+                # fill after the subscriber's notice (CI saw one empty reply): ask until the
+                # token is there or TIMEOUT has passed.
+                keys: set[str] = set()
+                deadline = time.monotonic() + TIMEOUT
+                while f"{ROOT}/alive/robot/3" not in keys and time.monotonic() < deadline:
+                    replies = world.liveliness().get(f"{ROOT}/alive/**", timeout=TIMEOUT / 4)
+                    keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
                 assert f"{ROOT}/alive/robot/3" in keys
             finally:
                 token.undeclare()
