@@ -139,14 +139,14 @@ def test_the_rule_sees_every_import():
     assert ("zformation.net.zenoh_session", "zformation.net.endpoints") in EDGES
 
 
-def test_the_robot_core_and_the_batch_path_load_no_zenoh():
-    """RobotCore and the batch simulation are pure: importing them (and all they import)
-    loads no Zenoh, so their rules run and are tested without a network."""
+def test_the_cores_and_the_batch_path_load_no_zenoh():
+    """WorldCore, RobotCore and the batch simulation are pure: importing them (and all
+    they import) loads no Zenoh, so their rules run and are tested without a network."""
     import subprocess
     import sys
 
-    code = ("import sys, zformation.nodes.robot_core, zformation.sim.batch; "
-            "print(sorted(m for m in sys.modules if 'zenoh' in m))")
+    code = ("import sys, zformation.nodes.world_core, zformation.nodes.robot_core, "
+            "zformation.sim.batch; print(sorted(m for m in sys.modules if 'zenoh' in m))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"

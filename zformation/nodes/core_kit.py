@@ -1,5 +1,5 @@
-"""What the pure cores (robot_core; the world's, once it has one) share, with no Zenoh:
-the clock they are given and the count of what they reject."""
+"""What the pure cores (robot_core, world_core) share, with no Zenoh: the clock they are
+given and the count of what they reject."""
 
 from __future__ import annotations
 
