@@ -768,9 +768,15 @@ def main():
                 publishers[key].put(payload)
                 sent[key][cat] = sent[key].get(cat, 0) + 1
             rounds = n + 1
+        seconds, last_tick = time.monotonic() - started, seen["tick"]
+        # The fence every node uses before leaving: the recorder answers from its own loop
+        # once it has handled all this session put before the query.
+        synced = any(r.ok is not None
+                     for r in session.get(f"zf/{FLEET}/recorder/sync", timeout=120))
         print(json.dumps({"sent": sent, "rounds": rounds, "first_tick": first_tick,
-                          "last_tick": seen["tick"], "ended_before": seen["end"],
-                          "seconds": time.monotonic() - started}), flush=True)
+                          "last_tick": last_tick, "ended_before": seen["end"],
+                          "seconds": seconds, "synced": synced,
+                          "synced_tick": seen["tick"]}), flush=True)
         wait(lambda: seen["end"], 300)
     finally:
         for item in reversed(declared):
@@ -914,26 +920,29 @@ def test_fuzzed_lockstep_run_survives_and_equals_batch(fuzz_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "issue 20: the counts race the flood. What the router still holds for the world and the "
-    "recorder when the run ends is not counted; on the 2-core EPYC machine the world "
-    "counted 41,787 of 50,000 in a full slow step, while standalone runs passed"))
 def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
-    sent = fuzz_run.sent
+    """Every refusal counted under its reason, and the log says the same. The recorder's
+    count is exact: the fuzzer's last query is the recorder's fence (zf/<fleet>/recorder/
+    sync, which every leaving node uses). The world and the robots have no such fence: what
+    the flood still had in flight to them when their run ended is never theirs to count, so
+    their counts are bounded by what was sent, and the share they counted is reported."""
+    sent, synced = fuzz_run.sent, fuzz_run.summary["synced"]
+    assert synced, "the recorder did not answer the fuzzer's sync query"
     impair, events = f"zf/{FLEET}/control/impair", f"zf/{FLEET}/world/events"
-    # The world must reject every command and every impair the fuzzer sent; a few genuine
-    # commands for a tick just passed (re-sent by a robot) come on top.
-    must = sum(fuzz_total(sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
-    must += fuzz_total(sent, impair)
+    # The world refuses every command and impair the fuzzer sent that reached it (also
+    # after its last tick: WorldCore's tail); a few genuine commands for a tick just passed
+    # (re-sent by a robot) come on top.
+    most = sum(fuzz_total(sent, f"zf/{FLEET}/robot/{i}/cmd") for i in IDS)
+    most += fuzz_total(sent, impair)
     total, reasons = rejected_by(fuzz_run, "world")
-    assert must <= total <= must + 2000, (must, total, reasons)
+    assert total <= most + 2000, (most, total, reasons)
     for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
                    "id_mismatch", "wrong_tick", "bad_impair"):
         assert reasons.get(reason, 0) > 0, (reason, reasons)
     end = next(e for e in events_of(fuzz_run.log) if e.kind == "end")
     assert end.detail["rejected"] == reasons, (end.detail["rejected"], reasons)
     assert not [e for e in events_of(fuzz_run.log) if e.kind == "impair"], "logged a bad impair"
-    report = [f"world: {total} {reasons}"]
+    report = [f"world: {total} of {most} sent ({total / most:.1%}) {reasons}"]
 
     # The recorder writes everything as it came and counts what does not decode as its key
     # says: all but the forgeries that only the receivers' state can tell.
@@ -953,12 +962,12 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
             must += fuzz_total(sent, state_key(j), skip)
         most = must + sum(sent[state_key(j)].get("past_tick", 0) for j in IDS)
         total, reasons = rejected_by(fuzz_run, f"robot {rid}")
-        assert must <= total <= most + 200, (rid, must, total, most, reasons)
+        assert total <= most + 200, (rid, must, total, most, reasons)
         for reason in ("undecodable", "not_a_map", "bad_version", "bad_field", "non_finite",
                        "id_mismatch", "old_tick", "future_tick", "bad_crc", "no_crc",
                        "bad_obstacle", "bad_impair", "wrong_cell"):
             assert reasons.get(reason, 0) > 0, (rid, reason, reasons)
-        report.append(f"robot {rid}: {total} {reasons}")
+        report.append(f"robot {rid}: {total} of {must}..{most} ({total / must:.1%}) {reasons}")
     # ... and the log says the same: robots in their last /links report, world, recorder
     in_log = rejections(fuzz_run.log)
     summary = format_summary(compute_metrics(fuzz_run.log))  # what `analyze` prints

@@ -21,6 +21,8 @@ from zformation.nodes.world_core import (
     RESEND_AFTER,
     RESEND_MAX,
     SHARING_WINDOW,
+    TAIL_MOST,
+    TAIL_QUIET,
     Put,
     WorldCore,
     sense_phases,
@@ -94,6 +96,13 @@ def senses(puts) -> dict[int, Sense]:
 def events(puts, kind: str | None = None) -> list[Event]:
     found = [Event.decode(p.payload) for p in puts if p.key == EVENTS]
     return [e for e in found if kind is None or e.kind == kind]
+
+
+def tail(core: WorldCore, clock: FakeClock) -> list[Put]:
+    """The run's tail: what its timer publishes at its time, until the end event."""
+    assert core.phase == "ending", core.phase
+    clock.now = max(clock.now, core.next_timer())
+    return core.on_timer()
 
 
 def timer_until(core: WorldCore, clock: FakeClock, t: float) -> list[tuple[float, Put]]:
@@ -327,22 +336,51 @@ def test_lockstep_with_no_robot_waits_for_one_then_goes_on_or_ends():
 
     core.on_liveliness(token(2), False)
     out = [p for _, p in timer_until(core, clock, clock.now + CONFIG.runtime.join_timeout)]
+    out += tail(core, clock)
     assert core.phase == "ended" and not core.completed
     assert leaves(out) == ["truth", "events:end"]
     assert events(out, "end")[0].detail["completed"] is False
 
 
 def test_lockstep_ends_with_the_last_truth_and_the_end_event():
-    core, _, _, _ = started("lockstep", "scenario.duration=0.1")  # two ticks
+    core, clock, _, _ = started("lockstep", "scenario.duration=0.1")  # two ticks
     for tick in (0, 1):
         for rid in IDS:
             out = command(core, rid, tick)
-    assert core.phase == "ended" and core.completed and core.tick == 2
-    assert leaves(out)[-2:] == ["truth", "events:end"]
+    assert core.phase == "ending" and core.completed and core.tick == 2
+    assert leaves(out)[-1:] == ["truth"] and Truth.decode(out[-1].payload).tick == 2
+    assert core.next_timer() == pytest.approx(clock.now + TAIL_QUIET)
+    out = tail(core, clock)
+    assert leaves(out) == ["events:end"] and core.phase == "ended"
     end = events(out, "end")[0]
     assert end.detail == {"ticks": 2, "completed": True, "rejected": {}}
-    assert Truth.decode(out[-2].payload).tick == 2
     assert command(core, 0, 2) == [] and core.on_timer() == []  # nothing after the end
+
+
+def test_the_end_counts_the_tail_of_a_flood():
+    """What is refused after the last tick still counts: the end event waits until
+    TAIL_QUIET s pass with no refusal, or TAIL_MOST s after the last tick."""
+    core, clock, _, _ = started("lockstep", "scenario.duration=0.05")  # one tick
+    for rid in IDS:
+        command(core, rid, 0)
+    assert core.phase == "ending"
+    finished = clock.now
+    assert command(core, 1, 1, key_id=2) == []  # refused (id_mismatch) ...
+    assert command(core, 1, 0) == []  # ... a genuine re-send of the last tick is not
+    assert tail(core, clock) == [] and core.phase == "ending"  # a refusal: wait again
+    assert core.next_timer() == pytest.approx(finished + 2 * TAIL_QUIET)
+    out = tail(core, clock)
+    assert events(out, "end")[0].detail["rejected"] == {"id_mismatch": 1}
+    # a flood that never stops: the end comes TAIL_MOST s after the last tick all the same
+    core, clock, _, _ = started("lockstep", "scenario.duration=0.05")
+    for rid in IDS:
+        command(core, rid, 0)
+    finished, out = clock.now, []
+    while not out:
+        core.on_command(keys.robot_key(FLEET, 0, "cmd"), b"\xc1")
+        out = tail(core, clock)
+    assert clock.now - finished == pytest.approx(TAIL_MOST)
+    assert events(out, "end")[0].detail["rejected"]["undecodable"] > 1
 
 
 def test_stop_ends_the_run_where_it_is():
@@ -409,7 +447,7 @@ def test_lockstep_world_and_robot_cores_in_process_equal_the_batch_run(tmp_path,
                 queue.append(Put(keys.state_key(cfg.scenario.name, by, out.cell), out.payload))
             elif out.leaf == "cmd":
                 queue.append(Put(keys.robot_key(cfg.scenario.name, by, "cmd"), out.payload))
-    assert world.phase == "ended" and world.completed
+    assert world.phase == "ending" and world.completed
     batch = read_run_log(run_batch(cfg, tmp_path / "batch.mcap").path)
     poses = np.array([t.poses for t in truths])
     assert [t.tick for t in truths] == list(batch.ticks)
@@ -438,7 +476,7 @@ def realtime_run(*sets: str, seconds: float = 1.0, commanding=(0, 1, 2, 3), late
     t0 = clock.now
     log = [(clock.now, p) for p in first]
     pending: list[tuple[float, Sense]] = []
-    while core.phase == "running":
+    while core.phase in ("running", "ending"):
         at = min([core.next_timer(), *(t for t, _ in pending)])
         clock.now = max(clock.now, at)
         if pause is not None and clock.now >= t0 + pause[0]:

@@ -71,13 +71,13 @@ class WorldNode:
     def loop(self) -> None:
         """Until the core's run is over: all that has come, then its timer if due."""
         core = self.core
-        while core.phase in ("joining", "running"):
+        while core.phase in ("joining", "running", "ending"):
             if self.stop.is_set():
                 self.publish(core.stop())
                 return
             wait = min(core.next_timer() - self.clock.monotonic(), MAX_WAIT)
             item = self.inbox.get(wait)
-            while item is not None and core.phase in ("joining", "running"):
+            while item is not None and core.phase in ("joining", "running", "ending"):
                 if item.handler is not None:
                     self.publish(item.handler(item))
                 item = self.inbox.get_nowait()

@@ -48,6 +48,8 @@ from zformation.sim.world import Reading, World
 RESEND_AFTER = 0.25  # s without a command in lockstep before the senses go again ...
 RESEND_MAX = 4.0  # ... and the wait doubles up to this within a tick
 SHARING_WINDOW = 0.5  # s of listening to the states before leaving a silent member out
+TAIL_QUIET = 0.2  # s: after the last tick the "end" event waits until no message was refused
+TAIL_MOST = 2.0  # for this long (at most this long): a flood's queued tail is counted too
 
 
 @dataclass(frozen=True)
@@ -101,8 +103,9 @@ def sense_phases(config: Config) -> dict[int, float]:
 class WorldCore:
     """The world process's whole behaviour; every input returns the messages to publish.
 
-    `phase` is "joining" (waiting for the fleet), "running", "ended" (the end event is
-    out) or "failed" (no robot joined: nothing ran). While `listening` is true the shell
+    `phase` is "joining" (waiting for the fleet), "running", "ending" (the last truth is
+    out; what still comes is counted until it is quiet), "ended" (the end event is out) or
+    "failed" (no robot joined: nothing ran). While `listening` is true the shell
     hands every state's key to ``on_state`` (lockstep: who shares before a member is left
     out)."""
 
@@ -126,6 +129,8 @@ class WorldCore:
         self.tick = 0
         self.phase = "joining"
         self.completed = False
+        self.tail_quiet_at = self.tail_until = math.inf  # "ending": when the end event goes
+        self.tail_rejected = 0  # refused messages counted at the last look at the tail
         self.early_events: list[Event] = []  # joins and leaves before the start event
         self.join_deadline = self.clock.monotonic() + config.runtime.join_timeout
         self.policy: LockstepWorld | RealTimeWorld = (
@@ -146,7 +151,7 @@ class WorldCore:
             self.rejected.add("id_mismatch")
         elif cmd.id not in self.alive:
             self.rejected.add("not_alive")
-        else:
+        elif self.phase == "running":
             self.policy.on_command(cmd)
         return self._progress()
 
@@ -162,6 +167,8 @@ class WorldCore:
             return []
         except ConfigError:
             self.rejected.add("bad_impair")
+            return []
+        if self.phase == "ending":
             return []
         self.log(f"links {impair.links or 'all'} changed: {impair.change}")
         return self.event("impair", None, links=impair.links, change=impair.change) \
@@ -206,6 +213,8 @@ class WorldCore:
         """The monotonic time at which ``on_timer`` has something to do (inf: none)."""
         if self.phase == "joining":
             return self.join_deadline
+        if self.phase == "ending":
+            return self.tail_quiet_at
         return self.policy.next_timer() if self.phase == "running" else math.inf
 
     def on_timer(self) -> list[Put]:
@@ -215,14 +224,18 @@ class WorldCore:
             if self.clock.monotonic() < self.join_deadline:
                 return []
             return self._give_up_joining()
+        if self.phase == "ending":
+            return self._tail()
         return self.policy.on_timer() if self.phase == "running" else []
 
     def stop(self) -> list[Put]:
         """A signal: end the run now (a fleet still joining starts with those up, and ends)."""
         if self.phase == "joining":
             out = self._give_up_joining()
-            return out + (self.finish(False) if self.phase == "running" else [])
-        return self.finish(False) if self.phase == "running" else []
+            return out + (self.finish(False) + self._end() if self.phase == "running" else [])
+        if self.phase == "ending":
+            return self._end()
+        return self.finish(False) + self._end() if self.phase == "running" else []
 
     # -- the run ----------------------------------------------------------------------------
     def _progress(self) -> list[Put]:
@@ -259,14 +272,31 @@ class WorldCore:
         return out + self.policy.begin()
 
     def finish(self, completed: bool) -> list[Put]:
-        """The last truth and the "end" event (with the counts)."""
-        self.phase, self.completed = "ended", completed
+        """The last truth; the "end" event follows once the tail is quiet (``_tail``)."""
+        self.phase, self.completed = "ending", completed
         if completed:
             self.tick = self.config.ticks
         self.listening = False
-        return [self.sim.truth(self.tick)] + self.event(
-            "end", None, ticks=self.tick, completed=completed, rejected=self.rejected.to_dict(),
-            **self.policy.timing())
+        now = self.clock.monotonic()
+        self.tail_quiet_at, self.tail_until = now + TAIL_QUIET, now + TAIL_MOST
+        self.tail_rejected = self.rejected.total
+        return [self.sim.truth(self.tick)]
+
+    def _tail(self) -> list[Put]:
+        """The "end" event once TAIL_QUIET s went by without a refused message, or
+        TAIL_MOST s after the last tick; meanwhile what comes is counted, not acted on."""
+        now = self.clock.monotonic()
+        if self.rejected.total > self.tail_rejected and now < self.tail_until:
+            self.tail_rejected = self.rejected.total
+            self.tail_quiet_at = min(now + TAIL_QUIET, self.tail_until)
+            return []
+        return self._end()
+
+    def _end(self) -> list[Put]:
+        """The "end" event, with the counts."""
+        self.phase = "ended"
+        return self.event("end", None, ticks=self.tick, completed=self.completed,
+                          rejected=self.rejected.to_dict(), **self.policy.timing())
 
     def event(self, kind: str, robot_id: int | None = None, **detail: object) -> list[Put]:
         """An event (and its status line, but for "end", which the shell's comes with the
