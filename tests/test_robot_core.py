@@ -244,3 +244,33 @@ def test_world_and_link_changes_are_status_events():
 def test_no_command_without_a_world(clock_kind):
     core = RobotCore(CONFIG, 0, FakeClock())
     assert leaves(core.on_sense(sense(0, 0, clock_kind, members=(0,)))) == ["state"]
+
+
+@pytest.mark.xfail(strict=True, reason="a state before the first sense makes the core lockstep")
+def test_realtime_uses_the_states_that_came_before_its_first_sense():
+    """A state before the first sense does not choose the clock: the sense does, and the
+    states that came meanwhile are the neighbours of its command."""
+    clock = FakeClock()
+    core = core_of(0, clock)
+    for rid in (1, 2):
+        assert core.on_state(*state(rid, 0, stamp=clock.wall()), rid) == []
+    outs = core.on_sense(sense(0, 0, "realtime"))
+    assert leaves(outs) == ["state", "cmd"]
+    assert sorted(core.receiver.latest) == [1, 2]
+    ref = RobotController(0, CONFIG)
+    views = [NeighbourView(j, pose_of(j), (), (0.0, 0.0), 0.0) for j in (1, 2)]
+    expected = ref.step(np.array(pose_of(0)), (), views, 0.0)
+    assert np.allclose(Command.decode(outs[1].payload).cmd, expected, atol=1e-12)
+
+
+@pytest.mark.xfail(strict=True, reason="a sense of another clock swaps the policy")
+def test_a_sense_of_another_clock_does_not_flip_the_policy():
+    """One world, one clock: its first sense chooses the rules until the world goes."""
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0, 1)))
+    assert core.on_sense(sense(0, 1, "realtime")) == []
+    assert core.rejected.to_dict() == {"wrong_clock": 1}
+    assert leaves(core.on_state(*state(1, 0))) == ["cmd"]  # still lockstep: it waited for 1
+    core.on_world(False)
+    core.on_world(True)
+    assert leaves(core.on_sense(sense(0, 0, "realtime"))) == ["state", "cmd"]  # a new world
