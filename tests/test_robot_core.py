@@ -113,6 +113,19 @@ def test_lockstep_keeps_early_states_for_their_tick():
     assert leaves(outs) == ["state", "cmd"]  # the early state was already there
 
 
+def test_lockstep_takes_the_states_that_came_before_its_first_sense():
+    """Joining a running world: each robot's newest ticks wait for the sense, which uses
+    those of its tick at once and keeps the later ones for theirs."""
+    core = core_of(0)
+    for tick in range(6):
+        core.on_state(*state(1, tick))
+    core.on_state(*state(2, 4))
+    core.on_state(*state(2, 4))  # a re-send
+    assert leaves(core.on_sense(sense(0, 4, members=(0, 1, 2)))) == ["state", "cmd"]
+    assert leaves(core.on_sense(sense(0, 5, members=(0, 1)))) == ["state", "cmd"]
+    assert core.rejected.total == 0
+
+
 def test_lockstep_rejects_what_a_world_cannot_send():
     core = core_of(0)
     core.on_sense(sense(0, 0, members=(0,)))
@@ -246,7 +259,6 @@ def test_no_command_without_a_world(clock_kind):
     assert leaves(core.on_sense(sense(0, 0, clock_kind, members=(0,)))) == ["state"]
 
 
-@pytest.mark.xfail(strict=True, reason="a state before the first sense makes the core lockstep")
 def test_realtime_uses_the_states_that_came_before_its_first_sense():
     """A state before the first sense does not choose the clock: the sense does, and the
     states that came meanwhile are the neighbours of its command."""
@@ -263,7 +275,6 @@ def test_realtime_uses_the_states_that_came_before_its_first_sense():
     assert np.allclose(Command.decode(outs[1].payload).cmd, expected, atol=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="a sense of another clock swaps the policy")
 def test_a_sense_of_another_clock_does_not_flip_the_policy():
     """One world, one clock: its first sense chooses the rules until the world goes."""
     core = core_of(0)

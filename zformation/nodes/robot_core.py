@@ -32,6 +32,7 @@ M = TypeVar("M")
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state ...
 RESEND_MAX = 2.0  # ... and the wait doubles up to this: a slow tick is not a lost message
 FUTURE_TICKS = 2  # states (lockstep) and senses (real time) at most this many ticks ahead
+Held = tuple[State, bytes, cells.Cell, float]  # a state before the first sense, and when
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,8 @@ class RobotCore:
         """A fresh controller and links: at start and when a world (re)appears."""
         self.controller = RobotController(self.id, self.config)
         self.receiver = Receiver(self.config, self.id)
-        self.policy: Lockstep | RealTime | None = None
+        self.policy: Lockstep | RealTime | None = None  # chosen by the first sense's clock
+        self.held: dict[tuple[int, int], Held] = {}  # (id, tick): states before that sense
         self.sense: Sense | None = None
         self.cell: cells.Cell | None = None  # of our offset point at the current sense
         self.own_state: bytes | None = None
@@ -119,11 +121,11 @@ class RobotCore:
             self.rejected.add("id_mismatch")
             return []
         policy = self.policy
-        if sense.clock == "realtime" and not isinstance(policy, RealTime):
-            policy = self.policy = RealTime(self)
-        elif sense.clock == "lockstep" and not isinstance(policy, Lockstep):
-            policy = self.policy = Lockstep(self)
-        assert policy is not None  # for the type checker: both branches set one
+        if policy is None:
+            policy = self.policy = Lockstep(self) if sense.clock == "lockstep" else RealTime(self)
+        elif sense.clock != ("realtime" if self.realtime else "lockstep"):
+            self.rejected.add("wrong_clock")  # one world, one clock, until the world goes
+            return []
         out = policy.take_sense(sense)
         return out if out is not None else self._new_tick(sense, policy)
 
@@ -137,6 +139,10 @@ class RobotCore:
                                sense.obstacles, velocity, self.clock.wall()).encode()
         out = [Out("state", self.own_state, self.cell)]
         policy.new_tick(sense)
+        held, self.held = self.held, {}
+        for state, payload, cell, at in held.values():
+            if not self.realtime or cells.hears(self.cell, cell):
+                policy.take_state(state, payload, cell, at)
         return out + self.try_command()
 
     def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None
@@ -160,10 +166,22 @@ class RobotCore:
             self.rejected.add("unknown_robot")
             return []
         if self.policy is None:
-            self.policy = Lockstep(self)  # before our first sense: keep it for its tick
-        if not self.policy.take_state(state, payload, cell):
+            self._hold(state, payload, cell)
+            return []
+        if not self.policy.take_state(state, payload, cell, self.clock.monotonic()):
             return []
         return self.try_command()
+
+    def _hold(self, state: State, payload: bytes, cell: cells.Cell) -> None:
+        """Before the first sense the world's clock is unknown: keep each robot's first
+        state of each of its FUTURE_TICKS + 1 newest ticks, and when it came, for the
+        policy that sense chooses."""
+        if (state.id, state.tick) in self.held:
+            return
+        self.held[state.id, state.tick] = (state, payload, cell, self.clock.monotonic())
+        ticks = sorted(tick for rid, tick in self.held if rid == state.id)
+        if len(ticks) > FUTURE_TICKS + 1:
+            del self.held[state.id, ticks[0]]
 
     def on_states(self, latest: list[tuple[bytes, cells.Cell, int | None]]) -> None:
         """Real time, coalesced: the latest state per key, handed over just before a sense."""
@@ -300,11 +318,11 @@ class Lockstep:
         for state, payload, cell in due:
             self._offer(state, payload, cell)
 
-    def take_state(self, state: State, payload: bytes, cell: cells.Cell) -> bool:
+    def take_state(self, state: State, payload: bytes, cell: cells.Cell, at: float) -> bool:
         """One arrival per (robot, tick); True if a command may now be due."""
-        sense = self.core.sense
-        current = -1 if sense is None else sense.tick
-        if sense is not None and state.tick > current + FUTURE_TICKS:
+        assert self.core.sense is not None  # a state before the first sense is held
+        current = self.core.sense.tick
+        if state.tick > current + FUTURE_TICKS:
             self.core.rejected.add("future_tick")
             return False
         if state.tick < current:
@@ -312,10 +330,6 @@ class Lockstep:
         arrived = self.arrived.setdefault(state.tick, set())
         if state.id in arrived:
             return False
-        if sense is None and len(self.arrived) > FUTURE_TICKS + 1:  # joining a running world
-            oldest = min(self.arrived)
-            del self.arrived[oldest]
-            self.early = [e for e in self.early if e[0].tick != oldest]
         if state.tick == current:
             self._offer(state, payload, cell)
         else:
@@ -394,10 +408,10 @@ class RealTime:
     def new_tick(self, sense: Sense) -> None:
         pass
 
-    def take_state(self, state: State, payload: bytes, cell: cells.Cell) -> bool:
+    def take_state(self, state: State, payload: bytes, cell: cells.Cell, at: float) -> bool:
         core = self.core
-        own = np.array(core.sense.pose[:2]) if core.sense is not None else np.zeros(2)
-        core.receiver.offer(state, payload, core.clock.monotonic(), own)
+        assert core.sense is not None  # a state before the first sense is held
+        core.receiver.offer(state, payload, at, np.array(core.sense.pose[:2]))
         return False  # real time commands at the sense, not at a state
 
     def views(self, sense: Sense) -> list[NeighbourView]:
