@@ -123,13 +123,13 @@ def test_lockstep_takes_the_states_that_came_before_its_first_sense():
     core.on_state(*state(2, 4))  # a re-send
     assert leaves(core.on_sense(sense(0, 4, members=(0, 1, 2)))) == ["state", "cmd"]
     assert leaves(core.on_sense(sense(0, 5, members=(0, 1)))) == ["state", "cmd"]
-    assert core.rejected.total == 0
+    assert core.counts.rejected.total == 0
 
 
 def test_lockstep_rejects_what_a_world_cannot_send():
     core = core_of(0)
     core.on_sense(sense(0, 0, members=(0,)))
-    assert core.cmd_sent_for == 0
+    assert core.tick is not None and core.tick.cmd is not None
     core.on_sense(sense(0, 5))
     core.on_sense(sense(1, 1))
     core.on_state(*state(1, 9))
@@ -137,14 +137,14 @@ def test_lockstep_rejects_what_a_world_cannot_send():
     core.on_state(*state(7, 0))
     core.on_state(b"\x93garbage", (0, 0))
     core.on_state(*state(1, 0), sender=2)  # robot 1's state on robot 2's key
-    assert core.rejected.to_dict() == {"future_tick": 2, "id_mismatch": 2, "wrong_cell": 1,
+    assert core.counts.rejected.to_dict() == {"future_tick": 2, "id_mismatch": 2, "wrong_cell": 1,
                                        "unknown_robot": 1, "undecodable": 1}
 
 
 def test_lockstep_repeated_sense_resends_state_and_command_with_new_members():
     core = core_of(0)
     core.on_sense(sense(0, 0, members=(0, 1)))
-    assert core.cmd_sent_for is None
+    assert core.tick is not None and core.tick.cmd is None
     outs = core.on_sense(sense(0, 0, members=(0,)))  # robot 1 gone: the world says so
     assert leaves(outs) == ["state", "cmd"]
     assert leaves(core.on_sense(sense(0, 0, members=(0,)))) == ["state", "cmd"]
@@ -167,7 +167,8 @@ def test_lockstep_resends_its_state_while_it_waits():
     assert leaves(core.on_timer()) == ["state"]
     for rid in (1, 2, 3):
         core.on_state(*state(rid, 0))
-    assert core.cmd_sent_for == 0 and core.next_timer() == math.inf  # done waiting
+    assert core.tick is not None and core.tick.cmd is not None  # done waiting
+    assert core.next_timer() == math.inf
 
 
 def test_state_cell_follows_the_offset_point_and_subscription_its_window():
@@ -208,7 +209,7 @@ def test_realtime_rejects_old_and_far_future_senses():
     core.on_sense(sense(0, 10, "realtime"))
     core.on_sense(sense(0, 9, "realtime"))
     core.on_sense(sense(0, 40, "realtime"))
-    assert core.rejected.to_dict() == {"old_tick": 1, "future_tick": 1}
+    assert core.counts.rejected.to_dict() == {"old_tick": 1, "future_tick": 1}
     clock.now += 1.0  # 20 periods later: tick 30 is due
     assert "cmd" in leaves(core.on_sense(sense(0, 30, "realtime")))
 
@@ -250,7 +251,7 @@ def test_world_and_link_changes_are_status_events():
                       ("impair", {"links": None, "change": {"loss": "100%"}}),
                       ("impair", {"links": [1], "change": {"delay": "50ms"}}),
                       ("world", {"alive": False})]
-    assert core.rejected.to_dict() == {"bad_impair": 1}
+    assert core.counts.rejected.to_dict() == {"bad_impair": 1}
 
 
 @pytest.mark.parametrize("clock_kind", ["lockstep", "realtime"])
@@ -280,7 +281,7 @@ def test_a_sense_of_another_clock_does_not_flip_the_policy():
     core = core_of(0)
     core.on_sense(sense(0, 0, members=(0, 1)))
     assert core.on_sense(sense(0, 1, "realtime")) == []
-    assert core.rejected.to_dict() == {"wrong_clock": 1}
+    assert core.counts.rejected.to_dict() == {"wrong_clock": 1}
     assert leaves(core.on_state(*state(1, 0))) == ["cmd"]  # still lockstep: it waited for 1
     core.on_world(False)
     core.on_world(True)

@@ -81,7 +81,7 @@ def sender(key: str) -> int | None:
 class Body(Protocol):
     """Where the robot's senses come from and its commands go: the world process
     (``WorldBody``) or a ROS 2 robot (``zformation.nodes.ros2_body``). The world-bound
-    rules are the body's: when the robot may command, when its sense is stale."""
+    rules are the body's: when the robot may command, when its odometry is stale."""
 
     def attach(self, node: RobotNode) -> None:
         """Declare the body's subscriptions and publishers on the node's bus."""
@@ -90,7 +90,7 @@ class Body(Protocol):
         """The world's liveliness token came or went."""
 
     def select(self, batch: list[Item]) -> list[Item]:
-        """The items of a batch to handle (a body may drop stale senses)."""
+        """The items of a batch to handle (a body drops the senses its core calls stale)."""
 
     def command(self, out: Out) -> None:
         """Send a command the core returned."""
@@ -121,13 +121,8 @@ class WorldBody:
         self.core.on_world(alive)
 
     def select(self, batch: list[Item]) -> list[Item]:
-        """Real time: a robot that fell behind acts on its newest sense only, instead of
-        working through a backlog of periods already gone."""
-        if not self.core.realtime:
-            return batch
         senses = [k for k, item in enumerate(batch) if item.handler == self._on_sense]
-        self.core.stale_senses += max(0, len(senses) - 1)
-        stale = set(senses[:-1])
+        stale = set(senses[:self.core.skip_stale(len(senses))])
         return [item for k, item in enumerate(batch) if k not in stale]
 
     def command(self, out: Out) -> None:
@@ -198,12 +193,13 @@ class RobotNode:
             self.body.halt()  # also on an exception: a ROS 2 robot gets a zero command
         if self.recorder_alive:
             sync_with_recorder(self.bus, self.fleet, self.role)
-        core = self.core
-        say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {core.stale_senses} "
-                       f"stale senses; rejected {core.rejected.total} messages "
-                       f"{core.rejected.to_dict()}")
-        status.emit("robot", "end", robot=self.id, sent=self.bus.sent, delivered=core.delivered,
-                    stale_senses=core.stale_senses, rejected=core.rejected.to_dict())
+        counts = self.core.counts
+        say(self.role, f"exiting; sent {self.bus.sent} messages; skipped {counts.stale_senses} "
+                       f"stale senses; rejected {counts.rejected.total} messages "
+                       f"{counts.rejected.to_dict()}")
+        status.emit("robot", "end", robot=self.id, sent=self.bus.sent,
+                    delivered=counts.delivered, stale_senses=counts.stale_senses,
+                    rejected=counts.rejected.to_dict())
         return 0
 
     def loop(self) -> None:

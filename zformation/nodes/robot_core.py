@@ -2,8 +2,10 @@
 
 No zenoh and no clock reads: the shell (``zformation.nodes.robot``) feeds it decoded-on-
 demand payloads with the time from an injected ``Clock``, and publishes what it returns.
-The lockstep and real-time rules are two small policies on it (``Lockstep``, ``RealTime``):
-which senses to take, when a command is due and whose states it uses.
+The rules of the world's clock are a policy (``Lockstep``, ``RealTime``), chosen by the
+clock of the first sense: it reads the tick (``Tick``) and its clock, never the core, and
+answers with decisions (``Reject``, ``Offer``, ``Ask``, ``Resend``, ``Silence``) that the
+core carries out.
 
 A tick: the world's sense (own pose p̂_i, detected obstacles) comes; the robot shares its
 state in the cell of its offset point (``zformation.net.cells``) and computes its command
@@ -15,13 +17,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import TypeVar
+from dataclasses import dataclass, field, replace
+from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
 from zformation.config import Config
-from zformation.control.robot import NeighbourView, RobotController
+from zformation.control.robot import RobotController
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
@@ -46,6 +48,101 @@ class Out:
     cmd: tuple[float, float] | None = None
 
 
+@dataclass(frozen=True)
+class Tick:
+    """The tick the robot is in: the world's sense, the cell of our offset point there, the
+    state we shared (`seq` its number) and the command we sent (None: not yet)."""
+
+    sense: Sense
+    cell: cells.Cell
+    state: bytes
+    seq: int
+    cmd: bytes | None = None
+
+
+@dataclass
+class Counts:
+    """What the robot counts over its life (a new world keeps them): messages rejected, by
+    reason; states delivered to it; stale senses skipped; the rejections last reported."""
+
+    rejected: Rejections = field(default_factory=Rejections)
+    delivered: int = 0
+    stale_senses: int = 0
+    reported: int = 0
+
+
+# -- the policies' decisions --------------------------------------------------------------------
+class Reject(NamedTuple):
+    """Count the message under `reason` and drop it."""
+
+    reason: str
+
+
+class Offer(NamedTuple):
+    """Hand `state` to the links as come at `at` (lockstep: the tick's t; real time: now)."""
+
+    state: State
+    payload: bytes
+    at: float
+
+
+class Ask(NamedTuple):
+    """Read the links for the command: take in what is due by `by`, then the latest state of
+    each of `members` (None: all) at time `now`, aged from the senders' stamps at wall time
+    `wall` (None: from their t)."""
+
+    by: float
+    now: float
+    members: frozenset[int] | None
+    wall: float | None
+
+
+class Resend(NamedTuple):
+    """Publish our state again."""
+
+
+class Silence(NamedTuple):
+    """The world, still up, has sent no sense for `timeout` s (or sends again)."""
+
+    silent: bool
+    timeout: float
+
+
+class Policy(Protocol):
+    """The rules of a clock: what the core asks of them, with the tick to read."""
+
+    mode: ClassVar[str]  # the Sense.clock it serves
+    commands_on_states: ClassVar[bool]  # a state may make the command due
+
+    def coalesces(self, perfect: bool) -> bool:
+        """May the shell keep states in rings and hand over the latest at a sense?"""
+
+    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
+        """Is a state from `cell` worth decoding?"""
+
+    def stale(self, senses: int) -> int:
+        """Of `senses` senses that came together, how many (the oldest) to skip."""
+
+    def take_sense(self, sense: Sense, tick: Tick | None) -> Literal["tick", "again"] | Reject:
+        """"tick": start a tick on `sense`; "again": the world sent our tick again."""
+
+    def start(self, tick: Tick) -> list[Offer]:
+        """`tick` has begun: the states to hand to the links now."""
+
+    def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
+                   at: float) -> Reject | list[Offer] | None:
+        """A state came (at `at`, monotonic): what goes to the links (None: dropped)."""
+
+    def ask(self, tick: Tick) -> Ask | None:
+        """How to read the links for the tick's command; None: not yet."""
+
+    def next_timer(self, tick: Tick, world_alive: bool) -> float:
+        """The monotonic time of the next `timer` with something to do (inf: none)."""
+
+    def timer(self, tick: Tick, world_alive: bool) -> Resend | Silence | None:
+        """The timer's work, as a decision."""
+
+
 class RobotCore:
     """Robot `robot_id`'s whole behaviour; every input returns the messages to publish."""
 
@@ -55,14 +152,7 @@ class RobotCore:
         """`log`: a line for people; `emit(event, **fields)`: the same as a status event."""
         self.config, self.id, self.clock, self.log = config, robot_id, clock or Clock(), log
         self.emit = emit
-        self.members_known = frozenset(config.ids)
-        self.side = config.runtime.cell_side(config.control.interaction_range)
-        self.rate = config.control.rate
-        self.report_every = max(1, int(round(self.rate)))
-        self.rejected = Rejections()
-        self.reported_rejections = 0
-        self.stale_senses = 0
-        self.delivered = 0  # states that reached us, from any cell we listen to
+        self.counts = Counts()
         self.world_alive = False
         self.done = False
         pose = next(r.pose for r in config.robots if r.id == robot_id)
@@ -73,41 +163,43 @@ class RobotCore:
         """A fresh controller and links: at start and when a world (re)appears."""
         self.controller = RobotController(self.id, self.config)
         self.receiver = Receiver(self.config, self.id)
-        self.policy: Lockstep | RealTime | None = None  # chosen by the first sense's clock
+        self.policy: Policy | None = None  # chosen by the first sense's clock
+        self.tick: Tick | None = None
         self.held: dict[tuple[int, int], Held] = {}  # (id, tick): states before that sense
-        self.sense: Sense | None = None
-        self.cell: cells.Cell | None = None  # of our offset point at the current sense
-        self.own_state: bytes | None = None
-        self.cmd_sent_for: int | None = None
-        self.cmd_payload: bytes | None = None
-        self.seq = 0
-
-    @property
-    def realtime(self) -> bool:
-        return isinstance(self.policy, RealTime)
 
     @property
     def coalesce(self) -> bool:
-        """Real time over perfect links: only each robot's latest state can matter, so the
-        shell may keep states undecoded in a ring and hand over the latest at a sense."""
-        return self.realtime and self.receiver.perfect
+        """Whether the shell may keep states undecoded in rings and hand over the latest of
+        each at a sense (``on_states``)."""
+        return self.policy is not None and self.policy.coalesces(self.receiver.perfect)
+
+    def skip_stale(self, senses: int) -> int:
+        """Of `senses` senses that came together, how many (the oldest) the shell skips."""
+        skip = 0 if self.policy is None else self.policy.stale(senses)
+        self.counts.stale_senses += skip
+        return skip
+
+    @property
+    def _side(self) -> float:
+        return self.config.runtime.cell_side(self.config.control.interaction_range)
 
     def _subscription(self, pose: Sequence[float]) -> frozenset[cells.Cell]:
         offset = self.config.control.offset
         return cells.subscription(pose[0] + offset * math.cos(pose[2]),
-                                  pose[1] + offset * math.sin(pose[2]), self.side,
+                                  pose[1] + offset * math.sin(pose[2]), self._side,
                                   self.config.runtime.cell_margin)
 
-    def cell_of_pose(self, pose: Sequence[float]) -> cells.Cell:
-        return cells.pose_cell(pose, self.config.control.offset, self.side)
-
     # -- inputs -----------------------------------------------------------------------------
+    def _reject(self, reason: str) -> list[Out]:
+        self.counts.rejected.add(reason)
+        return []
+
     def _decode(self, decode: Callable[[bytes], M], payload: bytes) -> M | None:
         """The message, or None once a malformed one is counted (by its reason) and dropped."""
         try:
             return decode(payload)
         except MessageError as exc:
-            self.rejected.add(exc.reason)
+            self._reject(exc.reason)
             return None
 
     def on_sense(self, payload: bytes) -> list[Out]:
@@ -118,59 +210,62 @@ class RobotCore:
     def on_reading(self, sense: Sense) -> list[Out]:
         """A sense, decoded (or made by a body of the robot's own odometry and sensors)."""
         if sense.id != self.id:
-            self.rejected.add("id_mismatch")
-            return []
+            return self._reject("id_mismatch")
         policy = self.policy
         if policy is None:
-            policy = self.policy = Lockstep(self) if sense.clock == "lockstep" else RealTime(self)
-        elif sense.clock != ("realtime" if self.realtime else "lockstep"):
-            self.rejected.add("wrong_clock")  # one world, one clock, until the world goes
-            return []
-        out = policy.take_sense(sense)
-        return out if out is not None else self._new_tick(sense, policy)
+            policy = Lockstep(self.clock) if sense.clock == "lockstep" else RealTime(
+                self.clock, self.config.control.rate, self.config.runtime.world_timeout)
+        elif sense.clock != policy.mode:
+            return self._reject("wrong_clock")  # one world, one clock, until the world goes
+        verdict = policy.take_sense(sense, self.tick)
+        if isinstance(verdict, Reject):
+            return self._reject(verdict.reason)
+        self.policy = policy
+        tick = self.tick
+        if verdict == "tick" or tick is None:
+            return self._new_tick(sense, policy)
+        again = [Out("state", tick.state, tick.cell)]
+        return again + ([Out("cmd", tick.cmd)] if tick.cmd is not None else self._command())
 
-    def _new_tick(self, sense: Sense, policy: Lockstep | RealTime) -> list[Out]:
-        self.sense = sense
-        self.cell = self.cell_of_pose(sense.pose)
-        self.cells = self._subscription(sense.pose)
-        self.seq += 1
+    def _new_tick(self, sense: Sense, policy: Policy) -> list[Out]:
+        seq = 1 if self.tick is None else self.tick.seq + 1
         velocity = (float(self.controller.velocity[0]), float(self.controller.velocity[1]))
-        self.own_state = State(self.id, sense.tick, sense.t, self.seq, sense.pose,
-                               sense.obstacles, velocity, self.clock.wall()).encode()
-        out = [Out("state", self.own_state, self.cell)]
-        policy.new_tick(sense)
+        own = State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles, velocity,
+                    self.clock.wall()).encode()
+        tick = self.tick = Tick(sense, cells.pose_cell(sense.pose, self.config.control.offset,
+                                                       self._side), own, seq)
+        self.cells = self._subscription(sense.pose)
+        self._offer(policy.start(tick), tick)
         held, self.held = self.held, {}
         for state, payload, cell, at in held.values():
-            if not self.realtime or cells.hears(self.cell, cell):
-                policy.take_state(state, payload, cell, at)
-        return out + self.try_command()
+            if policy.hears(tick, cell):
+                self._take(state, payload, cell, at, policy, tick)
+        return [Out("state", own, tick.cell)] + self._command()
 
     def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None
                  ) -> list[Out]:
         """A state that came on the subscription of `cell`, from the key of `sender`."""
-        self.delivered += 1
-        if self.realtime and self.cell is not None and not cells.hears(self.cell, cell):
-            return []  # a cell we listen to ahead of need: not decoded
+        self.counts.delivered += 1
+        policy, tick = self.policy, self.tick
+        if policy is not None and tick is not None and not policy.hears(tick, cell):
+            return []  # not decoded
         state = self._decode(State.decode, payload)
         if state is None:
             return []
         if sender is not None and sender != state.id:
-            self.rejected.add("id_mismatch")
-            return []
-        if self.cell_of_pose(state.pose) != cell:
-            self.rejected.add("wrong_cell")
-            return []
+            return self._reject("id_mismatch")
+        if cells.pose_cell(state.pose, self.config.control.offset, self._side) != cell:
+            return self._reject("wrong_cell")
         if state.id == self.id:
             return []  # our own, looped back
-        if state.id not in self.members_known:
-            self.rejected.add("unknown_robot")
-            return []
-        if self.policy is None:
+        if state.id not in self.receiver.links:
+            return self._reject("unknown_robot")
+        if policy is None or tick is None:
             self._hold(state, payload, cell)
             return []
-        if not self.policy.take_state(state, payload, cell, self.clock.monotonic()):
-            return []
-        return self.try_command()
+        if self._take(state, payload, cell, self.clock.monotonic(), policy, tick):
+            return self._command()
+        return []
 
     def _hold(self, state: State, payload: bytes, cell: cells.Cell) -> None:
         """Before the first sense the world's clock is unknown: keep each robot's first
@@ -183,6 +278,24 @@ class RobotCore:
         if len(ticks) > FUTURE_TICKS + 1:
             del self.held[state.id, ticks[0]]
 
+    def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float, policy: Policy,
+              tick: Tick) -> bool:
+        """A state to the policy; True if a command may now be due."""
+        verdict = policy.take_state(state, payload, cell, tick, at)
+        if isinstance(verdict, Reject):
+            self._reject(verdict.reason)
+            return False
+        if verdict is None:
+            return False
+        self._offer(verdict, tick)
+        return policy.commands_on_states
+
+    def _offer(self, offers: list[Offer], tick: Tick) -> None:
+        if offers:
+            own_xy = np.array(tick.sense.pose[:2])
+            for state, payload, at in offers:
+                self.receiver.offer(state, payload, at, own_xy)
+
     def on_states(self, latest: list[tuple[bytes, cells.Cell, int | None]]) -> None:
         """Real time, coalesced: the latest state per key, handed over just before a sense."""
         for payload, cell, sender in latest:
@@ -194,9 +307,9 @@ class RobotCore:
             return []
         self.log(f"world ended the run at t = {event.t:.2f} s")
         self.done = True
-        if self.sense is not None and (
-                not report_due(self.sense.tick, self.id, self.report_every)
-                or self.rejected.total != self.reported_rejections):
+        if self.tick is not None and (
+                not report_due(self.tick.sense.tick, self.id, self._report_every)
+                or self.counts.rejected.total != self.counts.reported):
             return [self.link_report()]  # a final report, with the whole run
         return []
 
@@ -211,9 +324,8 @@ class RobotCore:
         try:
             self.receiver.change(sources, impair.change)
         except ConfigError as exc:
-            self.rejected.add("bad_impair")
             self.log(f"impair rejected: {exc}")
-            return []
+            return self._reject("bad_impair")
         self.log(f"links from {sources or 'all'} changed: {impair.change}")
         self.emit("impair", links=sources, change=impair.change)
         return []
@@ -236,44 +348,69 @@ class RobotCore:
         self.done = self.config.runtime.on_world_lost == "exit"
 
     def on_timer(self) -> list[Out]:
-        return [] if self.policy is None else self.policy.timer()
+        policy, tick = self.policy, self.tick
+        if policy is None or tick is None:
+            return []
+        decision = policy.timer(tick, self.world_alive)
+        if isinstance(decision, Resend):
+            return [Out("state", tick.state, tick.cell)]
+        if isinstance(decision, Silence):
+            self.log(f"no sense from the world for {decision.timeout:g} s" if decision.silent
+                     else "senses from the world again")
+            self.emit("senses", silent=decision.silent, timeout=decision.timeout)
+        return []
 
     def next_timer(self) -> float:
         """The monotonic time at which ``on_timer`` has something to do (inf: none), so
         that the shell sleeps until a message comes or then, not on a fixed period."""
-        return math.inf if self.policy is None else self.policy.next_timer()
+        policy, tick = self.policy, self.tick
+        return math.inf if policy is None or tick is None else policy.next_timer(
+            tick, self.world_alive)
 
     # -- output -----------------------------------------------------------------------------
-    def try_command(self) -> list[Out]:
-        sense, policy = self.sense, self.policy
-        if (sense is None or policy is None or self.cmd_sent_for == sense.tick
-                or not self.world_alive):
+    @property
+    def _report_every(self) -> int:
+        return max(1, int(round(self.config.control.rate)))
+
+    def _command(self) -> list[Out]:
+        """The tick's command, once the policy says the states it needs are in."""
+        policy, tick = self.policy, self.tick
+        if policy is None or tick is None or tick.cmd is not None or not self.world_alive:
             return []
-        views = policy.views(sense)
-        if views is None:
+        ask = policy.ask(tick)
+        if ask is None:
             return []
+        receiver, sense = self.receiver, tick.sense
+        receiver.deliver(ask.by)
+        ages = None if ask.wall is None else {rid: max(0.0, ask.wall - s.stamp)
+                                              for rid, s in receiver.latest.items()}
+        views = receiver.views(ask.now, ask.members, ages)
         cmd = self.controller.step(np.array(sense.pose), sense.obstacles, views, sense.t)
         v_omega = (float(cmd[0]), float(cmd[1]))
-        self.cmd_payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
-        self.cmd_sent_for = sense.tick
-        out = [Out("cmd", self.cmd_payload, cmd=v_omega)]
-        if report_due(sense.tick, self.id, self.report_every):
+        payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
+        self.tick = replace(tick, cmd=payload)
+        out = [Out("cmd", payload, cmd=v_omega)]
+        if report_due(sense.tick, self.id, self._report_every):
             out.append(self.link_report())
         return out
 
     def link_report(self) -> Out:
-        self.reported_rejections = self.rejected.total
-        t = self.sense.t if self.sense is not None else 0.0
+        counts = self.counts
+        counts.reported = counts.rejected.total
+        t = self.tick.sense.t if self.tick is not None else 0.0
         return Out("links", LinkReport(self.id, t, self.receiver.diagnostics(),
-                                       self.rejected.to_dict(), self.delivered).encode())
+                                       counts.rejected.to_dict(), counts.delivered).encode())
 
 
 class Lockstep:
     """Tick k+1 only after our command for k; the command waits for the state of tick k of
     every robot the world lists for us (those in our cell window: eq. 1 needs no other)."""
 
-    def __init__(self, core: RobotCore):
-        self.core = core
+    mode: ClassVar[str] = "lockstep"
+    commands_on_states: ClassVar[bool] = True
+
+    def __init__(self, clock: Clock):
+        self.clock = clock
         self.members: frozenset[int] = frozenset()
         self.arrived: dict[int, set[int]] = {}  # tick -> ids whose state came
         self.early: list[tuple[State, bytes, cells.Cell]] = []  # before our sense of its tick
@@ -281,121 +418,129 @@ class Lockstep:
         self.resend_wait = RESEND_AFTER
         self.tick_started = math.nan  # monotonic time of the current tick's sense
 
-    def take_sense(self, sense: Sense) -> list[Out] | None:
-        """None: a new tick to work on; else what to send instead (maybe nothing)."""
-        core, current = self.core, self.core.sense
-        if current is None:
-            return None
-        if sense.tick == current.tick:
+    def coalesces(self, perfect: bool) -> bool:
+        return False  # every state of the tick is an arrival to count
+
+    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
+        return True  # ... whatever its cell
+
+    def stale(self, senses: int) -> int:
+        return 0  # every tick, in order
+
+    def take_sense(self, sense: Sense, tick: Tick | None) -> Literal["tick", "again"] | Reject:
+        if tick is None:
+            return "tick"
+        current = tick.sense.tick
+        if sense.tick == current:
             # the world sent this tick again: it may have missed our command or a state,
             # and whom we wait for may have changed (a robot gone)
-            self.members = frozenset(sense.members) - {core.id}
-            out = [Out("state", core.own_state, core.cell)] if core.own_state else []
-            if core.cmd_sent_for == sense.tick and core.cmd_payload is not None:
-                return out + [Out("cmd", core.cmd_payload)]
-            return out + core.try_command()
-        if sense.tick < current.tick:
-            core.rejected.add("old_tick")
-            return []
-        if sense.tick != current.tick + 1 or core.cmd_sent_for != current.tick:
-            core.rejected.add("future_tick")  # a world moves one tick at a time
-            return []
-        return None
+            self.members = frozenset(sense.members) - {sense.id}
+            return "again"
+        if sense.tick < current:
+            return Reject("old_tick")
+        if sense.tick != current + 1 or tick.cmd is None:
+            return Reject("future_tick")  # a world moves one tick at a time
+        return "tick"
 
-    def new_tick(self, sense: Sense) -> None:
-        core = self.core
-        self.members = frozenset(sense.members) - {core.id}
-        now = core.clock.monotonic()
+    def start(self, tick: Tick) -> list[Offer]:
+        sense = tick.sense
+        self.members = frozenset(sense.members) - {sense.id}
+        now = self.clock.monotonic()
         last_tick = now - self.tick_started  # nan on the first: max() keeps RESEND_AFTER
         self.tick_started = now
         # a fleet whose ticks take long waits as long before taking a state for lost
         self.resend_wait = min(max(RESEND_AFTER, 2.0 * last_tick), RESEND_MAX)
         self.resend_at = now + self.resend_wait
-        for tick in [k for k in self.arrived if k < sense.tick]:
-            del self.arrived[tick]
+        for k in [k for k in self.arrived if k < sense.tick]:
+            del self.arrived[k]
         due = [e for e in self.early if e[0].tick == sense.tick]
         self.early = [e for e in self.early if e[0].tick > sense.tick]
-        for state, payload, cell in due:
-            self._offer(state, payload, cell)
+        return [offer for state, payload, cell in due
+                for offer in self._arrive(state, payload, cell, tick)]
 
-    def take_state(self, state: State, payload: bytes, cell: cells.Cell, at: float) -> bool:
-        """One arrival per (robot, tick); True if a command may now be due."""
-        assert self.core.sense is not None  # a state before the first sense is held
-        current = self.core.sense.tick
+    def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
+                   at: float) -> Reject | list[Offer] | None:
+        """One arrival per (robot, tick)."""
+        current = tick.sense.tick
         if state.tick > current + FUTURE_TICKS:
-            self.core.rejected.add("future_tick")
-            return False
+            return Reject("future_tick")
         if state.tick < current:
-            return False  # a re-send of a tick we are done with
+            return None  # a re-send of a tick we are done with
         arrived = self.arrived.setdefault(state.tick, set())
         if state.id in arrived:
-            return False
+            return None
         if state.tick == current:
-            self._offer(state, payload, cell)
-        else:
-            arrived.add(state.id)
-            self.early.append((state, payload, cell))  # offered once our sense of its tick comes
-        return True
+            return self._arrive(state, payload, cell, tick)
+        arrived.add(state.id)
+        self.early.append((state, payload, cell))  # offered once our sense of its tick comes
+        return []
 
-    def _offer(self, state: State, payload: bytes, cell: cells.Cell) -> None:
-        """A state of the current tick: used if its cell is in our window (as in batch)."""
-        core, sense = self.core, self.core.sense
+    def _arrive(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick
+                ) -> list[Offer]:
+        """A state of the current tick: used if its cell is in our window (as in batch), at
+        its t (the links' delays are in simulated time)."""
         self.arrived.setdefault(state.tick, set()).add(state.id)
-        if sense is not None and core.cell is not None and cells.hears(core.cell, cell):
-            core.receiver.offer(state, payload, state.t, np.array(sense.pose[:2]))
+        return [Offer(state, payload, state.t)] if cells.hears(tick.cell, cell) else []
 
-    def views(self, sense: Sense) -> list[NeighbourView] | None:
-        """The neighbour views of this tick's command, or None while states are missing."""
-        core = self.core
+    def ask(self, tick: Tick) -> Ask | None:
+        """The states of this tick, once every member's has come."""
+        sense = tick.sense
         if not self.members <= self.arrived.get(sense.tick, set()):
             return None
-        core.receiver.deliver(sense.t)
-        return core.receiver.views(sense.t, self.members)
+        return Ask(sense.t, sense.t, self.members, None)
 
-    def next_timer(self) -> float:
-        core = self.core
-        waiting = core.sense is not None and core.cmd_sent_for != core.sense.tick
-        return self.resend_at if waiting and core.own_state is not None else math.inf
+    def next_timer(self, tick: Tick, world_alive: bool) -> float:
+        return self.resend_at if tick.cmd is None else math.inf
 
-    def timer(self) -> list[Out]:
+    def timer(self, tick: Tick, world_alive: bool) -> Resend | None:
         """Re-send our state while the tick's command still waits on others, waiting twice
         as long each time (a fleet too slow for its ticks must not flood itself)."""
-        core = self.core
-        if (core.sense is None or core.cmd_sent_for == core.sense.tick
-                or core.own_state is None or core.clock.monotonic() < self.resend_at):
-            return []
+        now = self.clock.monotonic()
+        if tick.cmd is not None or now < self.resend_at:
+            return None
         self.resend_wait = min(2.0 * self.resend_wait, RESEND_MAX)
-        self.resend_at = core.clock.monotonic() + self.resend_wait
-        return [Out("state", core.own_state, core.cell)]
+        self.resend_at = now + self.resend_wait
+        return Resend()
 
 
 class RealTime:
     """Wall-clock time: act on each sense at once with what the links have delivered."""
 
-    def __init__(self, core: RobotCore):
-        self.core = core
+    mode: ClassVar[str] = "realtime"
+    commands_on_states: ClassVar[bool] = False  # at the sense, with what came by then
+
+    def __init__(self, clock: Clock, rate: float, world_timeout: float):
+        self.clock, self.rate, self.world_timeout = clock, rate, world_timeout
         self.anchor = math.inf  # earliest (handling time − tick period) of senses
         self.beyond: int | None = None  # the last tick rejected as too far ahead
-        self.sensed_at = core.clock.monotonic()
+        self.sensed_at = clock.monotonic()
         self.world_silent = False
 
-    def take_sense(self, sense: Sense) -> list[Out] | None:
-        core, current = self.core, self.core.sense
-        if current is not None and sense.tick <= current.tick:
-            core.rejected.add("old_tick")
-            return []
-        if current is not None and not self._within_reach(sense):
-            core.rejected.add("future_tick")
-            return []
-        now = core.clock.monotonic()
+    def coalesces(self, perfect: bool) -> bool:
+        return perfect  # only each robot's latest state can matter
+
+    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
+        return cells.hears(tick.cell, cell)  # not a cell we listen to ahead of need
+
+    def stale(self, senses: int) -> int:
+        """A robot that fell behind acts on its newest sense only, instead of working
+        through a backlog of periods already gone."""
+        return max(0, senses - 1)
+
+    def take_sense(self, sense: Sense, tick: Tick | None) -> Literal["tick"] | Reject:
+        if tick is not None and sense.tick <= tick.sense.tick:
+            return Reject("old_tick")
+        if tick is not None and not self._within_reach(sense):
+            return Reject("future_tick")
+        now = self.clock.monotonic()
         self.sensed_at = now
-        self.anchor = min(self.anchor, now - sense.tick / core.rate)
-        return None
+        self.anchor = min(self.anchor, now - sense.tick / self.rate)
+        return "tick"
 
     def _within_reach(self, sense: Sense) -> bool:
         """No further ahead than the wall time since the world's start allows, plus a tick
         or two (a world that fell behind skips ticks to catch up)."""
-        limit = (self.core.clock.monotonic() - self.anchor) * self.core.rate + 1 + FUTURE_TICKS
+        limit = (self.clock.monotonic() - self.anchor) * self.rate + 1 + FUTURE_TICKS
         if sense.tick <= limit:
             return True
         # two senses beyond the limit, one after the other: the world is there, we were late
@@ -405,40 +550,29 @@ class RealTime:
             self.anchor = math.inf  # measured again from this sense on
         return follows
 
-    def new_tick(self, sense: Sense) -> None:
-        pass
+    def start(self, tick: Tick) -> list[Offer]:
+        return []
 
-    def take_state(self, state: State, payload: bytes, cell: cells.Cell, at: float) -> bool:
-        core = self.core
-        assert core.sense is not None  # a state before the first sense is held
-        core.receiver.offer(state, payload, at, np.array(core.sense.pose[:2]))
-        return False  # real time commands at the sense, not at a state
+    def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
+                   at: float) -> list[Offer]:
+        return [Offer(state, payload, at)]
 
-    def views(self, sense: Sense) -> list[NeighbourView]:
+    def ask(self, tick: Tick) -> Ask:
         """What the links delivered by now, each state's age from its sender's stamp."""
-        core = self.core
-        core.receiver.deliver(core.clock.monotonic())
-        wall = core.clock.wall()
-        ages = {rid: max(0.0, wall - s.stamp) for rid, s in core.receiver.latest.items()}
-        return core.receiver.views(sense.t, None, ages)
+        return Ask(self.clock.monotonic(), tick.sense.t, None, self.clock.wall())
 
-    def next_timer(self) -> float:
-        core = self.core
-        if core.sense is None or not core.world_alive or self.world_silent:
+    def next_timer(self, tick: Tick, world_alive: bool) -> float:
+        if not world_alive or self.world_silent:
             return math.inf  # a sense wakes the shell, and its timer call says so
-        return self.sensed_at + core.config.runtime.world_timeout
+        return self.sensed_at + self.world_timeout
 
-    def timer(self) -> list[Out]:
+    def timer(self, tick: Tick, world_alive: bool) -> Silence | None:
         """Say so when a world still up sends no sense for runtime.world_timeout (hung, or
         paused), and when its senses come again."""
-        core = self.core
-        if core.sense is None or not core.world_alive:
-            return []
-        timeout = core.config.runtime.world_timeout
-        silent = core.clock.monotonic() - self.sensed_at > timeout
-        if silent != self.world_silent:
-            self.world_silent = silent
-            core.log(f"no sense from the world for {timeout:g} s" if silent
-                     else "senses from the world again")
-            core.emit("senses", silent=silent, timeout=timeout)
-        return []
+        if not world_alive:
+            return None
+        silent = self.clock.monotonic() - self.sensed_at > self.world_timeout
+        if silent == self.world_silent:
+            return None
+        self.world_silent = silent
+        return Silence(silent, self.world_timeout)

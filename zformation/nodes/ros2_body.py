@@ -172,7 +172,7 @@ class Ros2Body:
         try:
             return decode(latest[0][1])
         except MessageError as exc:
-            self.core.rejected.add(exc.reason)
+            self.core.counts.rejected.add(exc.reason)
             return None
 
     def _odometry_silent(self) -> bool:
@@ -265,7 +265,7 @@ class Ros2Body:
         try:
             run = RunStart.decode(payload)
         except MessageError as exc:
-            self.core.rejected.add(exc.reason)
+            self.core.counts.rejected.add(exc.reason)
             return
         if self.run is None:
             self.run = run
