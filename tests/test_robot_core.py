@@ -126,6 +126,18 @@ def test_lockstep_takes_the_states_that_came_before_its_first_sense():
     assert core.counts.rejected.total == 0
 
 
+def test_lockstep_uses_a_listed_robots_state_after_its_token_went():
+    """The world's member list, not the tokens, says whose states the command uses."""
+    core = core_of(0)
+    core.on_sense(sense(0, 0, members=(0, 1, 2)))
+    core.on_state(*state(1, 0))
+    core.on_peer(1, False)  # robot 1 left after sharing its state of tick 0
+    cmd = Command.decode(core.on_state(*state(2, 0))[0].payload)
+    views = [NeighbourView(j, pose_of(j), ()) for j in (1, 2)]
+    expected = RobotController(0, CONFIG).step(np.array(pose_of(0)), (), views, 0.0)
+    assert np.allclose(cmd.cmd, expected, atol=1e-12)
+
+
 def test_lockstep_rejects_what_a_world_cannot_send():
     core = core_of(0)
     core.on_sense(sense(0, 0, members=(0,)))

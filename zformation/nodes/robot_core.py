@@ -113,6 +113,7 @@ class Policy(Protocol):
 
     mode: ClassVar[str]  # the Sense.clock it serves
     commands_on_states: ClassVar[bool]  # a state may make the command due
+    forgets_left: ClassVar[bool]  # a robot whose token went is no neighbour any more
 
     def coalesces(self, perfect: bool) -> bool:
         """May the shell keep states in rings and hand over the latest at a sense?"""
@@ -331,9 +332,8 @@ class RobotCore:
         return []
 
     def on_peer(self, robot_id: int, alive: bool) -> list[Out]:
-        """A robot's token came or went. Lockstep needs none of this (the world's member
-        list is the only truth); real time forgets a robot that left."""
-        if not alive:
+        """A robot's token came or went: the policy says whether that matters."""
+        if not alive and self.policy is not None and self.policy.forgets_left:
             self.receiver.forget(robot_id)
         return []
 
@@ -408,6 +408,7 @@ class Lockstep:
 
     mode: ClassVar[str] = "lockstep"
     commands_on_states: ClassVar[bool] = True
+    forgets_left: ClassVar[bool] = False  # the world's member list is the only truth
 
     def __init__(self, clock: Clock):
         self.clock = clock
@@ -508,6 +509,7 @@ class RealTime:
 
     mode: ClassVar[str] = "realtime"
     commands_on_states: ClassVar[bool] = False  # at the sense, with what came by then
+    forgets_left: ClassVar[bool] = True
 
     def __init__(self, clock: Clock, rate: float, world_timeout: float):
         self.clock, self.rate, self.world_timeout = clock, rate, world_timeout
