@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,7 +15,17 @@ from zformation.config import load_config
 from zformation.control.robot import NeighbourView, RobotController
 from zformation.net import cells, keys
 from zformation.net.messages import Command, Event, Impair, LinkReport, Sense, State
-from zformation.nodes.robot_core import RESEND_AFTER, RobotCore
+from zformation.nodes.robot_core import (
+    RESEND_AFTER,
+    RESEND_MAX,
+    Ask,
+    Lockstep,
+    Offer,
+    RealTime,
+    Resend,
+    RobotCore,
+    Tick,
+)
 
 CONFIG = load_config(FIG5)
 SIDE = CONFIG.runtime.cell_side(CONFIG.control.interaction_range)
@@ -298,3 +309,117 @@ def test_a_sense_of_another_clock_does_not_flip_the_policy():
     core.on_world(False)
     core.on_world(True)
     assert leaves(core.on_sense(sense(0, 0, "realtime"))) == ["state", "cmd"]  # a new world
+
+
+# -- the policies' rules ----------------------------------------------------------------------
+def tick_of(rid: int, k: int, clock: str = "lockstep", members=(0, 1, 2, 3)) -> Tick:
+    """The tick a core would be in at its sense `k`."""
+    s = Sense.decode(sense(rid, k, clock, members))
+    return Tick(s, cells.pose_cell(s.pose, OFFSET, SIDE), b"ours", k + 1)
+
+
+def test_lockstep_offers_its_windows_states_at_their_t_and_asks_once_all_members_are_in():
+    policy = Lockstep(FakeClock())
+    tick = tick_of(0, 3, members=(0, 1, 2))
+    assert policy.start(tick) == []
+    far, far_cell = state(1, 3, pose=(pose_of(1)[0] + 3 * SIDE, pose_of(1)[1], 0.0))
+    assert policy.take_state(State.decode(far), far, far_cell, tick, 0.0) == []  # arrived
+    assert policy.ask(tick) is None  # robot 2's state is missing
+    near, near_cell = state(2, 3)
+    s = State.decode(near)
+    assert policy.take_state(s, near, near_cell, tick, 123.0) == [Offer(s, near, s.t)]
+    assert policy.take_state(s, near, near_cell, tick, 123.0) is None  # a re-send
+    assert policy.ask(tick) == Ask(s.t, s.t, frozenset({1, 2}), None)
+
+
+def test_lockstep_waits_before_a_resend_twice_as_long_as_its_last_tick_took():
+    clock = FakeClock()
+    policy = Lockstep(clock)
+    policy.start(tick_of(0, 0))
+    clock.now += 0.4  # a slow tick
+    tick = tick_of(0, 1)
+    policy.start(tick)
+    assert policy.next_timer(tick, True) == pytest.approx(clock.now + 0.8)
+    clock.now += 0.81
+    assert isinstance(policy.timer(tick, True), Resend)
+    assert policy.next_timer(tick, True) == pytest.approx(clock.now + 1.6)
+    clock.now += 10.0
+    tick = tick_of(0, 2)
+    policy.start(tick)
+    assert policy.next_timer(tick, True) == pytest.approx(clock.now + RESEND_MAX)
+    done = replace(tick, cmd=b"sent")
+    assert policy.next_timer(done, True) == math.inf
+    clock.now += RESEND_MAX
+    assert policy.timer(done, True) is None
+
+
+def test_realtime_offers_a_state_as_it_came_and_asks_for_all_aged_at_the_wall_clock():
+    clock = FakeClock()
+    policy = RealTime(clock, CONFIG.control.rate, CONFIG.runtime.world_timeout)
+    tick = tick_of(0, 5, "realtime")
+    payload, cell = state(1, 4)
+    s = State.decode(payload)
+    assert policy.take_state(s, payload, cell, tick, 42.0) == [Offer(s, payload, 42.0)]
+    assert policy.ask(tick) == Ask(clock.now, tick.sense.t, None, clock.wall())
+
+
+@pytest.mark.parametrize("clock_kind", ["lockstep", "realtime"])
+def test_what_a_robot_decodes_skips_and_coalesces_is_its_clocks(clock_kind):
+    """Real time: the newest of the senses that came together, states only from its
+    window, and in rings over perfect links; lockstep: every sense and every state."""
+    realtime = clock_kind == "realtime"
+    core = core_of(0)
+    assert core.skip_stale(3) == 0 and not core.coalesce  # no clock before the first sense
+    core.on_sense(sense(0, 0, clock_kind))
+    assert core.tick is not None
+    assert core.skip_stale(3) == (2 if realtime else 0) and core.skip_stale(0) == 0
+    assert core.counts.stale_senses == (2 if realtime else 0)
+    far = (core.tick.cell[0] + 2, core.tick.cell[1])  # listened to, ahead of need
+    core.on_state(b"junk", far)
+    core.on_state(b"junk", core.tick.cell)
+    assert core.counts.delivered == 2
+    assert core.counts.rejected.total == (1 if realtime else 2)  # the far one not decoded
+    assert core.coalesce == realtime
+    core.on_impair(Impair({"delay": "50ms"}).encode())
+    assert not core.coalesce  # the links' queue takes every state
+
+
+def test_realtime_takes_a_world_that_skipped_ahead_at_its_second_sense_beyond_reach():
+    clock = FakeClock()
+    core = core_of(0, clock)
+    core.on_sense(sense(0, 0, "realtime"))
+    clock.now += 0.05
+    assert core.on_sense(sense(0, 10, "realtime")) == []  # ten ticks in one period
+    clock.now += 0.05
+    assert "cmd" in leaves(core.on_sense(sense(0, 11, "realtime")))  # the world is there
+    clock.now += 0.05
+    assert "cmd" in leaves(core.on_sense(sense(0, 12, "realtime")))  # reach from 11 on
+    assert core.counts.rejected.to_dict() == {"future_tick": 1}
+
+
+def test_realtime_ages_a_state_from_its_senders_stamp():
+    """An old stamp is an old state, whatever its t: past neighbour_timeout it is not used."""
+    clock = FakeClock()
+    core = core_of(0, clock)
+    core.on_sense(sense(0, 0, "realtime"))
+    timeout = CONFIG.runtime.neighbour_timeout
+    core.on_state(*state(1, 0, stamp=clock.wall() - timeout - 0.5), 1)
+    core.on_state(*state(2, 0, stamp=clock.wall() - 0.2), 2)
+    clock.now += 0.05
+    core.on_sense(sense(0, 1, "realtime"))
+    links = core.receiver.diagnostics()
+    assert links["1"]["used"] == 0
+    assert links["2"]["used"] == 1 and links["2"]["age_mean"] == pytest.approx(0.25)
+
+
+def test_realtime_delays_a_state_held_before_the_first_sense_from_when_it_came():
+    clock = FakeClock()
+    core = RobotCore(load_config(FIG5, ['links.delay="50ms"']), 0, clock)
+    core.on_world(True)
+    core.on_state(*state(1, 0, stamp=clock.wall()), 1)
+    clock.now += 0.03
+    core.on_sense(sense(0, 0, "realtime"))
+    assert core.receiver.latest == {}  # due 50 ms after it came: in 20 ms
+    clock.now += 0.03
+    core.on_sense(sense(0, 1, "realtime"))
+    assert sorted(core.receiver.latest) == [1]
