@@ -202,6 +202,36 @@ def test_errors_carry_the_key(tmp_path):
     assert str(error.value).startswith(f"{path}: control.h: ")
 
 
+ONE_ROBOT = {"robots": [{"id": 0, "pose": [0.0, 0.0, 0.0]}]}
+CIRCLE = {"type": "circle", "center": [1.0, 1.0], "radius": 0.5}
+
+
+@pytest.mark.parametrize(("raw", "message"), [
+    ({"controll": {}}, "controll: unknown section; did you mean 'control'?"),
+    ({"control": {"kpp": 0.3}}, "control.kpp: unknown key; did you mean 'kp'?"),
+    ({"control": {"zzz": 0.3}}, "control.zzz: unknown key"),  # nothing close: no guess
+    ({"robots": [{"id": 0, "pose": [0.0, 0.0, 0.0], "namespce": "/a"}]},
+     "robots[0].namespce: unknown key; did you mean 'namespace'?"),
+    ({"obstacles": [CIRCLE | {"knwon": False}]},
+     "obstacles[0].knwon: unknown key; did you mean 'known'?"),
+    ({"obstacles": [CIRCLE | {"radus": 0.5}]},
+     "obstacles[0].radus: unknown key; did you mean 'radius'?"),
+])
+def test_unknown_keys_name_the_closest_known_one(raw, message):
+    with pytest.raises(ConfigError) as error:
+        parse_config(ONE_ROBOT | raw)
+    assert str(error.value) == message
+
+
+def test_the_command_line_says_the_close_match(zformation_main, tmp_path):
+    path = tmp_path / "scenario.toml"
+    path.write_text(BASE, encoding="utf-8")
+    code, _, err = zformation_main("sim", path, "--out", tmp_path / "run.mcap",
+                                   "--set", "control.kpp=0.3")
+    assert code == 2 and err.strip().endswith(
+        f"{path}: control.kpp: unknown key; did you mean 'kp'?"), err
+
+
 # --- overrides -----------------------------------------------------------------------------
 
 

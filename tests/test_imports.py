@@ -17,6 +17,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "zformation"
 CONFIG_PIECES = {
     "zformation.config",
+    "zformation.config.schema",
     "zformation.errors",
     "zformation.control.formation",
     "zformation.control.geometry",

@@ -1,20 +1,19 @@
 """Scenario configuration: TOML parsed and validated once into frozen dataclasses.
 
 Every key is named in the README, whose configuration table states the same defaults as
-the code (``tests/test_readme.py`` checks it). An unknown key, a wrong type or an
-out-of-range value raises ``ConfigError`` naming the key; ``load_config`` adds the file.
-Defaults are the paper's Table I (SPEC §5).
+the code (``tests/test_readme.py`` checks it). An unknown key (with the closest known one),
+a wrong type or an out-of-range value raises ``ConfigError`` naming the key;
+``load_config`` adds the file. Defaults are the paper's Table I (SPEC §5).
 
 One style for every section, with each default written once, in the dataclass:
 
 * a frozen dataclass whose field defaults *are* the defaults (no default: required);
 * a parser table ``{key: parser}`` with exactly the dataclass's fields, each parser a
   ``(value, dotted_key) -> value`` function that raises ``ConfigError(dotted_key, …)``
-  (``number``, ``integer``, ``string``, ``vector``, ``vectors``, ``endpoints``, ``boolean``
-  below, or
-  the unit parsers of ``net/units.py``);
+  (the toolkit of ``config/schema.py``, the unit parsers of ``config/units.py``, or one of
+  a section's own below);
 * ``parse_section(Cls, raw, "name", TABLE)`` builds ``Cls(**parsed)`` from the keys that
-  are present, so absent keys take the dataclass defaults, as ``net/links.py`` does; the
+  are present, so absent keys take the dataclass defaults, as ``config/links.py`` does; the
   section's ``_name`` function then checks what involves several keys.
 
 To add a section ``[name]`` (``[viewer]`` was added so): write ``NameConfig`` and
@@ -29,13 +28,27 @@ import dataclasses
 import json
 import math
 import tomllib
-from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
+from zformation.config.schema import (
+    ANY_NUMBER,
+    NON_NEGATIVE,
+    POSITIVE,
+    Parser,
+    boolean,
+    check_keys,
+    integer,
+    number,
+    parse_section,
+    show,
+    string,
+    vector,
+    vectors,
+)
 from zformation.control.formation import (
     SHAPES,
     FormationConfig,
@@ -308,89 +321,7 @@ def _links_to_dict(links: LinksConfig) -> dict:
     return out
 
 
-# --- parsers: (raw value, dotted key) -> value, or ConfigError naming the key ---------------
-
-Parser = Callable[[Any, str], Any]
-T = TypeVar("T")
-
-
-def _show(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 40 else text[:37] + "..."
-
-
-def number(low: float | None = None, high: float | None = None, *, low_open: bool = False,
-           high_open: bool = False) -> Parser:
-    """A finite number (int or float, never a bool) within the bounds, as a float."""
-
-    def parse(value: Any, key: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(key, f"must be a number, got {_show(value)}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(key, f"must be finite, got {value}")
-        if low is not None and (value <= low if low_open else value < low):
-            raise ConfigError(key, f"must be {'>' if low_open else '≥'} {low}, got {value:g}")
-        if high is not None and (value >= high if high_open else value > high):
-            raise ConfigError(key, f"must be {'<' if high_open else '≤'} {high}, got {value:g}")
-        return value
-
-    return parse
-
-
-POSITIVE = number(0.0, low_open=True)
-NON_NEGATIVE = number(0.0)
-ANY_NUMBER = number()
-
-
-def integer(low: int | None = None) -> Parser:
-    def parse(value: Any, key: str) -> int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(key, f"must be an integer, got {_show(value)}")
-        if low is not None and value < low:
-            raise ConfigError(key, f"must be ≥ {low}, got {value}")
-        return value
-
-    return parse
-
-
-def string(choices: tuple[str, ...] | None = None) -> Parser:
-    def parse(value: Any, key: str) -> str:
-        if not isinstance(value, str):
-            raise ConfigError(key, f"must be a string, got {_show(value)}")
-        if choices is not None and value not in choices:
-            raise ConfigError(key, f"must be one of {', '.join(choices)}; got {value!r}")
-        return value
-
-    return parse
-
-
-def vector(length: int) -> Parser:
-    """A list of `length` finite numbers, as a tuple of floats."""
-
-    def parse(value: Any, key: str) -> tuple[float, ...]:
-        if (not isinstance(value, list | tuple) or len(value) != length
-                or not all(isinstance(v, int | float) and not isinstance(v, bool)
-                           for v in value)):
-            raise ConfigError(key, f"must be a list of {length} numbers, got {_show(value)}")
-        if not all(math.isfinite(v) for v in value):
-            raise ConfigError(key, "must be finite")
-        return tuple(float(v) for v in value)
-
-    return parse
-
-
-def vectors(length: int, shape: str, minimum: int = 0) -> Parser:
-    """A list of at least `minimum` vectors (`shape` names one in errors: "[x, y]")."""
-    item = vector(length)
-
-    def parse(value: Any, key: str) -> tuple[tuple[float, ...], ...]:
-        if not isinstance(value, list) or len(value) < minimum:
-            least = f"at least {minimum} " if minimum else ""
-            raise ConfigError(key, f"must be a list of {least}{shape}")
-        return tuple(item(v, f"{key}[{k}]") for k, v in enumerate(value))
-
-    return parse
+# --- the sections ---------------------------------------------------------------------------
 
 
 def endpoints(listen: bool) -> Parser:
@@ -400,42 +331,10 @@ def endpoints(listen: bool) -> Parser:
         if isinstance(value, str):
             value = [value]
         if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(key, f"must be a list of strings, got {_show(value)}")
+            raise ConfigError(key, f"must be a list of strings, got {show(value)}")
         return tuple(check_endpoint(v, key, listen=listen) for v in value)
 
     return parse
-
-
-def boolean(value: Any, key: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(key, f"must be true or false, got {_show(value)}")
-    return value
-
-
-def _required(cls: type, name: str) -> bool:
-    f = next(f for f in dataclasses.fields(cls) if f.name == name)
-    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-
-
-def parse_section(cls: type[T], raw: Any, name: str, parsers: Mapping[str, Parser]) -> T:
-    """``cls(**parsed)`` from the TOML table `raw`: the keys present go through their
-    parsers (in table order), absent keys take the dataclass defaults, a field without a
-    default is required, and keys the table does not know are errors."""
-    if not isinstance(raw, dict):
-        raise ConfigError(name, f"must be a table, got {type(raw).__name__}")
-    values = {}
-    for key, parse in parsers.items():
-        if key in raw:
-            values[key] = parse(raw[key], f"{name}.{key}")
-        elif _required(cls, key):
-            raise ConfigError(f"{name}.{key}", "is required")
-    unknown = sorted(set(raw) - set(parsers))
-    if unknown:
-        raise ConfigError(f"{name}.{unknown[0]}", "unknown key")
-    return cls(**values)
-
-
-# --- the sections ---------------------------------------------------------------------------
 
 
 def _fleet_name(value: Any, key: str) -> str:
@@ -644,6 +543,7 @@ def _robots(raw: Any) -> tuple[tuple[RobotConfig, ...], Overrides]:
         name = f"robots[{k}]"
         if not isinstance(item, dict):
             raise ConfigError(name, f"must be a table, got {type(item).__name__}")
+        check_keys(item, (*_ROBOT, *_BODY), name)
         own = {key: v for key, v in item.items() if key in _BODY}
         robot = parse_section(RobotConfig, {key: v for key, v in item.items() if key not in own},
                               name, _ROBOT)
@@ -699,6 +599,7 @@ def _obstacles(raw: Any) -> tuple[tuple[Obstacle, ...], tuple[int, ...]]:
             unknown.append(k)
         kind = string(tuple(_OBSTACLES))(item["type"], f"{name}.type")
         cls, parsers = _OBSTACLES[kind]
+        check_keys(item, ("type", "known", *parsers), name)
         fields = {key: v for key, v in item.items() if key not in ("type", "known")}
         obstacle: Obstacle = parse_section(cls, fields, name, parsers)
         if isinstance(obstacle, Segment) and obstacle.start == obstacle.end:
@@ -728,9 +629,7 @@ def _formation(raw: Any) -> FormationConfig:
 
 def parse_config(raw: dict) -> Config:
     """Validate a TOML-shaped dict into a Config; raises ConfigError naming the key."""
-    unknown = sorted(set(raw) - set(SECTIONS))
-    if unknown:
-        raise ConfigError(unknown[0], "unknown section")
+    check_keys(raw, SECTIONS, "", "section")
     # a section left out takes all its defaults
     scenario = parse_section(ScenarioConfig, raw.get("scenario", {}), "scenario", _SCENARIO)
     control = _control(raw.get("control", {}))
