@@ -23,9 +23,9 @@ CONFIG_PIECES = {
     "zformation.control.geometry",
     "zformation.control.laws",
     "zformation.control.sigma",
-    "zformation.net.endpoints",
+    "zformation.config.endpoints",
     "zformation.net.links",
-    "zformation.net.units",
+    "zformation.config.units",
 }
 LAYERS = {  # top-level name under zformation -> layer; higher layers import lower ones
     "cli": 3, "__main__": 3,
@@ -137,7 +137,7 @@ def test_the_rule_sees_every_import():
     """The checker itself: it finds the edges this file's docstring promises exist."""
     assert ("zformation.config", "zformation.net.links") in EDGES
     assert ("zformation.cli", "zformation.nodes.launch") in EDGES  # function-level
-    assert ("zformation.net.zenoh_session", "zformation.net.endpoints") in EDGES
+    assert ("zformation.net.zenoh_session", "zformation.config.endpoints") in EDGES
 
 
 def test_the_robot_core_and_the_batch_path_load_no_zenoh():

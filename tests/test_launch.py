@@ -12,7 +12,7 @@ from conftest import pid_alive
 from fleet import FIG5
 
 from zformation.config import load_config
-from zformation.net.endpoints import NetOptions
+from zformation.config.endpoints import NetOptions
 from zformation.nodes import launch
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from zformation.config.units import parse_duration, parse_length, parse_probability
 from zformation.errors import ConfigError
 from zformation.net.links import (
     Link,
@@ -23,7 +24,6 @@ from zformation.net.links import (
     link_params_to_dict,
     parse_links,
 )
-from zformation.net.units import parse_duration, parse_length, parse_probability
 
 Z = 5.0  # standard errors allowed
 

@@ -15,8 +15,8 @@ import pytest
 from fleet import CONFIGS, endpoint, zf
 
 from zformation.config import NetworkConfig
+from zformation.config.endpoints import NetOptions
 from zformation.net import keys
-from zformation.net.endpoints import NetOptions
 from zformation.net.messages import RunStart
 from zformation.net.zenoh_session import Bus, zenoh_config
 from zformation.ros2 import msgs, rmw

@@ -21,8 +21,8 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from zformation.cli import _ros2_tap
 from zformation.config import NetworkConfig, load_config
+from zformation.config.endpoints import NetOptions
 from zformation.net import keys
-from zformation.net.endpoints import NetOptions
 from zformation.net.messages import Event
 from zformation.net.zenoh_session import Bus, zenoh_config
 from zformation.nodes.recorder import RecorderNode

@@ -11,8 +11,8 @@ import pytest
 from fleet import CONFIGS, endpoint
 
 from zformation.config import NetworkConfig, load_config
+from zformation.config.endpoints import NetOptions
 from zformation.net import keys
-from zformation.net.endpoints import NetOptions
 from zformation.net.messages import Event, RunStart, Truth
 from zformation.net.zenoh_session import Bus, zenoh_config
 from zformation.nodes.ros2_sim import CMD_VEL_TIMEOUT, Ros2SimNode

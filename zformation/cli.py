@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from zformation.config import Config
+from zformation.config.endpoints import NetOptions
 from zformation.errors import ConfigError, RunLogError
-from zformation.net.endpoints import NetOptions
 from zformation.nodes import status
 
 EXIT_BAD_INPUT = 2
@@ -416,7 +416,7 @@ def _bare_number(text: str) -> float | None:
 def _delays_ms(text: str) -> list[float]:
     """--delay as [links] delay reads it ("400ms", "0.4s"). A bare number other than 0 is
     refused: [links] reads it as seconds, and this option used to read milliseconds."""
-    from zformation.net.units import parse_duration
+    from zformation.config.units import parse_duration
 
     out = []
     for item in _items(text, "--delay"):
@@ -430,7 +430,7 @@ def _delays_ms(text: str) -> list[float]:
 
 def _losses(text: str) -> list[float]:
     """--loss as [links] loss reads it: fractions (0.1) or percentages ("10%")."""
-    from zformation.net.units import parse_probability
+    from zformation.config.units import parse_probability
 
     return [parse_probability(item if (number := _bare_number(item)) is None else number,
                               "--loss") for item in _items(text, "--loss")]

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from zformation.config.endpoints import endpoint_list
 from zformation.config.schema import (
     ANY_NUMBER,
     NON_NEGATIVE,
@@ -44,7 +45,6 @@ from zformation.config.schema import (
     integer,
     number,
     parse_section,
-    show,
     string,
     vector,
     vectors,
@@ -59,7 +59,6 @@ from zformation.control.formation import (
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
 from zformation.control.laws import AVOIDANCE_LAWS, LawParams
 from zformation.errors import ConfigError
-from zformation.net.endpoints import check_endpoint
 from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
@@ -324,19 +323,6 @@ def _links_to_dict(links: LinksConfig) -> dict:
 # --- the sections ---------------------------------------------------------------------------
 
 
-def endpoints(listen: bool) -> Parser:
-    """A Zenoh endpoint or a list of them; port 0 only where `listen`ed on."""
-
-    def parse(value: Any, key: str) -> tuple[str, ...]:
-        if isinstance(value, str):
-            value = [value]
-        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(key, f"must be a list of strings, got {show(value)}")
-        return tuple(check_endpoint(v, key, listen=listen) for v in value)
-
-    return parse
-
-
 def _fleet_name(value: Any, key: str) -> str:
     name = string()(value, key)
     if not name or any(c in name for c in "/*$?#@ "):
@@ -437,9 +423,9 @@ _OBSTACLES: dict[str, tuple[type, dict[str, Parser]]] = {
 
 _NETWORK: dict[str, Parser] = {
     "mode": string(("client", "peer")),
-    "listen": endpoints(listen=True),
-    "connect": endpoints(listen=False),
-    "world_listen": endpoints(listen=True),
+    "listen": endpoint_list(listen=True),
+    "connect": endpoint_list(listen=False),
+    "world_listen": endpoint_list(listen=True),
     "zenoh_config": string(),
 }
 

@@ -105,8 +105,8 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 
+from zformation.config.units import parse_duration, parse_length, parse_probability
 from zformation.errors import ConfigError
-from zformation.net.units import parse_duration, parse_length, parse_probability
 
 DISTRIBUTIONS = ("uniform", "normal", "pareto", "paretonormal")
 LOSS_MODELS = ("random", "gemodel", "state")

@@ -18,8 +18,8 @@ from typing import Any
 import zenoh
 
 from zformation.config import NetworkConfig
+from zformation.config.endpoints import NetOptions, check_endpoint
 from zformation.errors import ConfigError
-from zformation.net.endpoints import NetOptions, check_endpoint
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router

@@ -1,11 +1,14 @@
 """Zenoh endpoints (locators) and the command line's network options, without zenoh.
 
 `check_endpoint` is the rule for ``proto/address[:port]`` that both the config's
-``[network]`` lists and the command line's ``--listen`` / ``--connect`` follow.
+``[network]`` lists (``endpoint_list``) and the command line's ``--listen`` / ``--connect``
+follow.
 """
 
 from dataclasses import dataclass
+from typing import Any
 
+from zformation.config.schema import Parser, show
 from zformation.errors import ConfigError
 
 PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
@@ -37,3 +40,16 @@ def check_endpoint(value: str, key: str, listen: bool = False) -> str:
             raise ConfigError(key, f"endpoint needs host:port with a port in {low}..65535: "
                                    f"{value!r}")
     return value
+
+
+def endpoint_list(listen: bool) -> Parser:
+    """A Zenoh endpoint or a list of them; port 0 only where `listen`ed on."""
+
+    def parse(value: Any, key: str) -> tuple[str, ...]:
+        if isinstance(value, str):
+            value = [value]
+        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(key, f"must be a list of strings, got {show(value)}")
+        return tuple(check_endpoint(v, key, listen=listen) for v in value)
+
+    return parse
