@@ -216,6 +216,9 @@ CIRCLE = {"type": "circle", "center": [1.0, 1.0], "radius": 0.5}
      "obstacles[0].knwon: unknown key; did you mean 'known'?"),
     ({"obstacles": [CIRCLE | {"radus": 0.5}]},
      "obstacles[0].radus: unknown key; did you mean 'radius'?"),
+    ({"links": {"lost": 0.1}}, "links.lost: unknown key; did you mean 'loss'?"),
+    ({"links": {"override": [{"from": 0, "to": 1, "dealy": "1ms"}]}},
+     "links.override[0].dealy: unknown key; did you mean 'delay'?"),
 ])
 def test_unknown_keys_name_the_closest_known_one(raw, message):
     with pytest.raises(ConfigError) as error:

@@ -24,7 +24,7 @@ CONFIG_PIECES = {
     "zformation.control.laws",
     "zformation.control.sigma",
     "zformation.config.endpoints",
-    "zformation.net.links",
+    "zformation.config.links",
     "zformation.config.units",
 }
 LAYERS = {  # top-level name under zformation -> layer; higher layers import lower ones
@@ -135,7 +135,7 @@ def test_no_hidden_imports():
 
 def test_the_rule_sees_every_import():
     """The checker itself: it finds the edges this file's docstring promises exist."""
-    assert ("zformation.config", "zformation.net.links") in EDGES
+    assert ("zformation.config", "zformation.config.links") in EDGES
     assert ("zformation.cli", "zformation.nodes.launch") in EDGES  # function-level
     assert ("zformation.net.zenoh_session", "zformation.config.endpoints") in EDGES
 

@@ -1,4 +1,5 @@
-"""Statistical and parsing tests of the netem-like link model (zformation.net.links).
+"""Statistical tests of the netem-like link model (zformation.net.links) and parsing tests
+of its settings (zformation.config.links).
 
 Tolerances: every statistical check allows 5 standard errors of the estimate for the sample
 size used (a false failure has probability < 1e-6 per check); where draws are correlated the
@@ -13,17 +14,16 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from zformation.config.units import parse_duration, parse_length, parse_probability
-from zformation.errors import ConfigError
-from zformation.net.links import (
-    Link,
+from zformation.config.links import (
     LinkParams,
-    LinkQueue,
     LinksConfig,
     apply_change,
     link_params_to_dict,
     parse_links,
 )
+from zformation.config.units import parse_duration, parse_length, parse_probability
+from zformation.errors import ConfigError
+from zformation.net.links import Link, LinkQueue
 
 Z = 5.0  # standard errors allowed
 

@@ -1,4 +1,4 @@
-"""The README's configuration table and the [links] table in net/links.py state the code's
+"""The README's configuration table and the [links] table in config/links.py state the code's
 defaults: parse both tables and compare each key with its dataclass field, so that a
 changed default fails here until the documentation says it too."""
 
@@ -11,14 +11,13 @@ from pathlib import Path
 
 import pytest
 
-from zformation.config import DEFAULT_RANGE, SECTIONS, TABLES
-from zformation.net import links
-from zformation.net.links import LinkParams
+from zformation.config import DEFAULT_RANGE, SECTIONS, TABLES, links
+from zformation.config.links import LinkParams
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 NO_DEFAULT = object()  # "required" in the README, a dataclass field without a default
 # [[obstacles]] has no defaults (every key of each type is required); [links] points to the
-# table in net/links.py, checked below.
+# table in config/links.py, checked below.
 OTHER_TABLES = {"obstacles", "links"}
 
 
@@ -91,7 +90,7 @@ def test_readme_states_both_table_one_interaction_ranges():
 
 
 def _links_table() -> dict[str, str]:
-    """{key: default} from the reStructuredText table of net/links.py's docstring."""
+    """{key: default} from the reStructuredText table of config/links.py's docstring."""
     rows = re.findall(r"^``(\w+)``\s+(\S+(?: - \w+)?)\s", links.__doc__, flags=re.MULTILINE)
     return dict(rows)
 

@@ -462,8 +462,8 @@ def cmd_impair(args: argparse.Namespace) -> int:
     import tomllib
 
     from zformation.config import NetworkConfig
+    from zformation.config.links import LinkParams, apply_change
     from zformation.net import keys
-    from zformation.net.links import LinkParams, apply_change
     from zformation.net.messages import Impair
     from zformation.net.zenoh_session import Bus, zenoh_config
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from zformation.config.endpoints import endpoint_list
+from zformation.config.links import LinksConfig, parse_links
 from zformation.config.schema import (
     ANY_NUMBER,
     NON_NEGATIVE,
@@ -59,7 +60,6 @@ from zformation.control.formation import (
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
 from zformation.control.laws import AVOIDANCE_LAWS, LawParams
 from zformation.errors import ConfigError
-from zformation.net.links import LinksConfig, link_params_to_dict, parse_links
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
             "runtime", "links", "formation", "viewer", "planner", "body")
@@ -293,7 +293,7 @@ class Config:
                           for k, o in enumerate(self.obstacles)],
             "network": _drop_none(asdict(self.network)),
             "runtime": _drop_none(asdict(self.runtime)),
-            "links": _links_to_dict(self.links),
+            "links": self.links.to_dict(),
             "viewer": _drop_none(asdict(self.viewer)),
         }
         if self.formation.is_template:
@@ -310,14 +310,6 @@ class Config:
 
 def _drop_none(d: dict) -> dict:
     return {k: v for k, v in d.items() if v is not None}
-
-
-def _links_to_dict(links: LinksConfig) -> dict:
-    out = link_params_to_dict(links.default)
-    if links.overrides:
-        out["override"] = [{"from": src, "to": dst, **link_params_to_dict(p)}
-                           for (src, dst), p in sorted(links.overrides.items())]
-    return out
 
 
 # --- the sections ---------------------------------------------------------------------------
@@ -466,7 +458,7 @@ _FORMATION: dict[str, Parser] = {
 }
 
 # Every section's dataclass and parser table, for the tests that hold them to one another
-# and to the README. [links] has its own table in net/links.py; [[obstacles]] one per type.
+# and to the README. [links] has its own table in config/links.py; [[obstacles]] one per type.
 TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
     "scenario": (ScenarioConfig, _SCENARIO),
     "control": (ControlConfig, _CONTROL),

@@ -15,8 +15,9 @@ from collections.abc import Set as AbstractSet
 import numpy as np
 
 from zformation.config import Config
+from zformation.config.links import apply_change
 from zformation.control.robot import NeighbourView
-from zformation.net.links import Link, LinkQueue, apply_change
+from zformation.net.links import Link, LinkQueue
 from zformation.net.messages import MessageError, State
 
 LINK_STREAM = 0x11AC  # SeedSequence key that separates link randomness from the world's

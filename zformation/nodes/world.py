@@ -18,10 +18,10 @@ from collections.abc import Callable
 import numpy as np
 
 from zformation.config import Config
+from zformation.config.links import LinkParams, apply_change
 from zformation.errors import ConfigError
 from zformation.net import keys
 from zformation.net.cells import pose_cell, window
-from zformation.net.links import LinkParams, apply_change
 from zformation.net.messages import (
     Command,
     Event,
