@@ -26,7 +26,7 @@ config, live changes) ``null`` means the default for ``ge_r``, ``state_p31`` and
 key                        default    meaning (netem option)
 =========================  =========  ======================================================
 ``delay``                  0          base delay (``delay TIME``)
-``jitter``                 0          delay spread (``delay TIME JITTER``); see below
+``jitter``                 0          delay spread (``delay TIME JITTER``); see net/links.py
 ``delay_correlation``      0          lag-1 correlation of the jitter draws (``... CORR``)
 ``distribution``           "uniform"  "uniform" | "normal" | "pareto" | "paretonormal"
 ``loss_model``             "random"   "random" | "gemodel" | "state"
