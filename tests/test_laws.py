@@ -1,4 +1,5 @@
-"""The two control laws (zformation.control.laws) and the robot controller (control.robot)."""
+"""The two control laws (zformation.control.laws), the neighbour graph (control.pairs) and
+the robot controller (control.robot)."""
 
 import dataclasses
 from pathlib import Path
@@ -9,17 +10,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from zformation.config import load_config
-from zformation.control import laws
+from zformation.control import pairs
 from zformation.control.geometry import Circle, ObstacleSet, Segment
 from zformation.control.laws import (
     LawParams,
     alpha_sum,
     control_update,
     navigation,
-    neighbour_edges,
     obstacle_push,
     robot_velocity,
 )
+from zformation.control.pairs import close_pairs, neighbour_edges
 from zformation.control.robot import NeighbourView, RobotController
 from zformation.control.sigma import sigma_norm_of_distance
 from zformation.sim.batch import _Fleet
@@ -117,14 +118,32 @@ def test_kd_tree_neighbours_match_brute_force(n, c, seed):
 def test_dense_and_kd_tree_paths_agree(n, c, seed):
     p = np.random.default_rng(seed).uniform(0.0, 25.0, size=(n, 2))
     kd = neighbour_edges(p, c)
-    original = laws.DENSE_NEIGHBOUR_LIMIT
+    original = pairs.DENSE_NEIGHBOUR_LIMIT
     try:
-        laws.DENSE_NEIGHBOUR_LIMIT = 10**6  # force the dense path on the same points
+        pairs.DENSE_NEIGHBOUR_LIMIT = 10**6  # force the dense path on the same points
         dense = neighbour_edges(p, c)
     finally:
-        laws.DENSE_NEIGHBOUR_LIMIT = original
+        pairs.DENSE_NEIGHBOUR_LIMIT = original
     np.testing.assert_array_equal(kd[0], dense[0])
     np.testing.assert_array_equal(kd[1], dense[1])
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(97, 200), st.floats(0.5, 4.0), st.integers(0, 2**32 - 1))
+def test_close_pairs_are_the_neighbour_graph_once_each_way(n, c, seed):
+    """close_pairs and neighbour_edges follow one rule; both paths give the same, in order."""
+    p = np.random.default_rng(seed).uniform(0.0, 25.0, size=(n, 2))
+    kd = close_pairs(p, c)
+    i_idx, j_idx = neighbour_edges(p, c)
+    assert kd.tolist() == sorted([i, j] for i, j in zip(i_idx.tolist(), j_idx.tolist(),
+                                                         strict=True) if i < j)
+    original = pairs.DENSE_NEIGHBOUR_LIMIT
+    try:
+        pairs.DENSE_NEIGHBOUR_LIMIT = 10**6  # force the dense path on the same points
+        dense = close_pairs(p, c)
+    finally:
+        pairs.DENSE_NEIGHBOUR_LIMIT = original
+    np.testing.assert_array_equal(kd, dense)
 
 
 @SETTINGS

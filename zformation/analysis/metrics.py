@@ -15,10 +15,10 @@ import numpy as np
 
 from zformation.config import Config, parse_config
 from zformation.control.geometry import ObstacleSet
+from zformation.control.pairs import close_pairs
 from zformation.net.messages import MessageError, is_counts
 from zformation.net.plan_message import PlanMessage
 from zformation.runlog import STATES, TRUTH, RunLog
-from zformation.sim.collisions import close_pairs
 
 ALL_PAIRS_LIMIT = 16
 CONVERGENCE_BAND = 0.05

@@ -6,7 +6,8 @@
 Everything here is vectorised over robots and works on *directed edges* (i, j) of the
 neighbour graph (1): the batch simulation passes every robot and every edge, a robot
 process passes itself (row 0) and what its neighbours shared, through ``robot_velocity``.
-Positions are (N, 2); edges are two index arrays (E,) with i sorted ascending.
+Positions are (N, 2); edges are two index arrays (E,) with i sorted ascending, as
+``control/pairs.py`` finds them.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ from zformation.control.sigma import (
 )
 
 AVOIDANCE_LAWS = ("individual", "consensus")
-DENSE_NEIGHBOUR_LIMIT = 96  # above this many robots, neighbour search uses a k-d tree
 
 
 @dataclass(frozen=True)
@@ -61,30 +61,6 @@ class LawParams:
     def d_beta(self) -> float:
         """d_β = ‖d′‖_σ."""
         return float(sigma_norm_of_distance(self.d_obstacle, self.epsilon))
-
-
-def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """Directed edges (i, j), j ∈ N_i^α = {j ≠ i : ‖p_j − p_i‖ < c} (eq. 1), i ascending.
-
-    Dense for small fleets; a k-d tree (O(N log N)) for large ones.
-    """
-    n = len(p)
-    if n <= DENSE_NEIGHBOUR_LIMIT:
-        delta = p[None, :, :] - p[:, None, :]
-        mask = np.einsum("ijk,ijk->ij", delta, delta) < interaction_range**2
-        np.fill_diagonal(mask, False)
-        i_idx, j_idx = np.nonzero(mask)
-        return i_idx, j_idx
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(p).query_pairs(interaction_range, output_type="ndarray")
-    if len(pairs):
-        gap = np.linalg.norm(p[pairs[:, 1]] - p[pairs[:, 0]], axis=1)
-        pairs = pairs[gap < interaction_range]
-    i_idx = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j_idx = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.argsort(i_idx * n + j_idx)
-    return i_idx[order], j_idx[order]
 
 
 def _sum_per_robot(i_idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:

@@ -7,24 +7,8 @@ import numpy as np
 
 from zformation.config import Config
 from zformation.control.geometry import ObstacleSet
-from zformation.control.laws import DENSE_NEIGHBOUR_LIMIT
+from zformation.control.pairs import DENSE_NEIGHBOUR_LIMIT, close_pairs
 from zformation.net.messages import Event
-
-
-def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:
-    """Pairs (P, 2), i < j, of points (N, 2) closer than `distance`."""
-    n = len(points)
-    if n <= DENSE_NEIGHBOUR_LIMIT:
-        delta = points[None, :, :] - points[:, None, :]
-        close = np.einsum("ijk,ijk->ij", delta, delta) < distance**2
-        return np.argwhere(np.triu(close, 1))
-    from scipy.spatial import cKDTree
-
-    pairs = cKDTree(points).query_pairs(distance, output_type="ndarray")
-    if len(pairs):
-        gap = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
-        pairs = np.sort(pairs[gap < distance], axis=1)
-    return pairs.reshape(-1, 2)
 
 
 class CollisionMonitor:

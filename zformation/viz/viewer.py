@@ -34,10 +34,10 @@ import orjson
 from zformation.analysis.metrics import judged_pairs
 from zformation.config import Config
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
+from zformation.control.pairs import close_pairs
 from zformation.net import keys
 from zformation.net.messages import Event, LinkReport, MessageError, Truth, decode_obstacles
 from zformation.runlog import RunLogWriter
-from zformation.sim.collisions import close_pairs
 from zformation.viz import foxglove as fg
 
 TRANSFORMS, SCENE, LOG = "foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log"
