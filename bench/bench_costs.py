@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from zformation.agent.robot import NeighbourView, RobotController
 from zformation.config import load_config
-from zformation.control.robot import NeighbourView, RobotController
 from zformation.net.messages import State
 from zformation.runlog import RunLogWriter
 from zformation.sim.batch import run_batch

@@ -30,7 +30,7 @@ CONFIG_PIECES = {
 LAYERS = {  # top-level name under zformation -> layer; higher layers import lower ones
     "cli": 3, "__main__": 3,
     "nodes": 2, "sim": 2, "analysis": 2, "viz": 2,
-    "net": 1, "ros2": 1, "control": 1, "runlog": 1,
+    "net": 1, "ros2": 1, "control": 1, "agent": 1, "runlog": 1,
 }
 LAZY_IMPORTS_ALLOWED = {"zformation.cli"}
 

@@ -1,5 +1,5 @@
 """The two control laws (zformation.control.laws), the neighbour graph (control.pairs) and
-the robot controller (control.robot)."""
+the robot controller (agent.robot)."""
 
 import dataclasses
 from pathlib import Path
@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from zformation.agent.robot import NeighbourView, RobotController
 from zformation.config import load_config
 from zformation.control import pairs
 from zformation.control.geometry import Circle, ObstacleSet, Segment
@@ -21,7 +22,6 @@ from zformation.control.laws import (
     robot_velocity,
 )
 from zformation.control.pairs import close_pairs, neighbour_edges
-from zformation.control.robot import NeighbourView, RobotController
 from zformation.control.sigma import sigma_norm_of_distance
 from zformation.sim.batch import _Fleet
 from zformation.sim.world import World

@@ -14,11 +14,11 @@ import shapely
 from conftest import NO_VIEWER
 from fleet import net_set, zf
 
+from zformation.agent.planner import grown, initial_plan, shortest_path
+from zformation.agent.robot import NeighbourView, RobotController
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config, parse_config
 from zformation.control.geometry import Circle, Polygon, Segment
-from zformation.control.planner import grown, initial_plan, shortest_path
-from zformation.control.robot import NeighbourView, RobotController
 from zformation.errors import ConfigError
 from zformation.net.messages import MessageError, pack
 from zformation.net.plan_message import PlanMessage

@@ -10,8 +10,8 @@ from fleet import FIG5, FakeClock
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from zformation.agent.robot import NeighbourView, RobotController
 from zformation.config import load_config
-from zformation.control.robot import NeighbourView, RobotController
 from zformation.net import cells, keys
 from zformation.net.messages import Command, Event, Impair, LinkReport, Sense, State
 from zformation.nodes.robot_core import RESEND_AFTER, RobotCore

@@ -216,7 +216,7 @@ class ViewerConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """A planned reference p_r (beyond the paper; zformation.control.planner)."""
+    """A planned reference p_r (beyond the paper; zformation.agent.planner)."""
 
     kind: str = "none"  # "none": p_r is goal/waypoints, as in the paper; "path": planned
     inflation: float | None = None  # m; None: formation radius + robot radius + margin

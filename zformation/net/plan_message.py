@@ -1,6 +1,6 @@
 """`zf/<fleet>/world/plan`: the planner's path, for the log and viewers (never for control).
 
-Every robot computes its plan itself (``zformation.control.planner``); the world publishes
+Every robot computes its plan itself (``zformation.agent.planner``); the world publishes
 the first plan once, the batch simulation every plan and replan its fleet made. Fields:
 ``t``, ``cause`` ("start", "replan" or "stuck"), ``points`` [[x, y], …], ``reachable``,
 ``note`` (why a target is unreachable, or why the fleet is stuck), ``inflation`` [m] and
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from zformation.agent.planner import Plan, initial_plan
 from zformation.config import Config
 from zformation.control.geometry import Obstacle
-from zformation.control.planner import Plan, initial_plan
 from zformation.net.messages import (
     MAX_VERTICES,
     VERSION,

@@ -14,9 +14,9 @@ from collections.abc import Set as AbstractSet
 
 import numpy as np
 
+from zformation.agent.robot import NeighbourView
 from zformation.config import Config
 from zformation.config.links import apply_change
-from zformation.control.robot import NeighbourView
 from zformation.net.links import Link, LinkQueue
 from zformation.net.messages import MessageError, State
 

@@ -20,8 +20,8 @@ from typing import TypeVar
 
 import numpy as np
 
+from zformation.agent.robot import NeighbourView, RobotController
 from zformation.config import Config
-from zformation.control.robot import NeighbourView, RobotController
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from zformation.agent.planner import Reference, fleet_view
+from zformation.agent.robot import RobotController
 from zformation.config import Config
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
-from zformation.control.planner import Reference, fleet_view
-from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
 from zformation.net.cells import Cell, hears, pose_cell

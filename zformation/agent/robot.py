@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from zformation.agent.planner import Reference, fleet_view
 from zformation.config import Config
 from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import obstacle_push, robot_velocity
-from zformation.control.planner import Reference, fleet_view
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 
 
