@@ -25,13 +25,13 @@ from conftest import NO_VIEWER, pick_free_port
 from fleet import FIG5, FLEET, IDS, endpoint, events_of, launched, net_set, zf
 
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
-from zformation.analysis.sweep import COLUMNS
 from zformation.config import NetworkConfig, load_config
 from zformation.control.geometry import obstacle_from_dict
 from zformation.net.messages import Command, Impair, LinkReport, MessageError, State, unpack
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLog, read_run_log
 from zformation.sim.batch import run_batch
+from zformation.sim.sweep import COLUMNS
 
 Z = 5.0  # standard errors allowed in the statistical checks
 STARTUP = 30.0  # s for processes to start and find each other on a loaded machine

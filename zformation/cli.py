@@ -438,7 +438,7 @@ def _losses(text: str) -> list[float]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from zformation.analysis.plots import plot_sweep
-    from zformation.analysis.sweep import run_sweep
+    from zformation.sim.sweep import run_sweep
 
     delays = _delays_ms(args.delay)
     losses = _losses(args.loss)
