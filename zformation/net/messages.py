@@ -1,7 +1,8 @@
 """Wire messages: msgpack maps with string keys and "v": 1, one encode/decode pair each.
 
 Decoding validates shape, types and finiteness and raises ``MessageError`` with a short
-reason, which receivers count and drop (never a crash). Pure: no zenoh here.
+reason, which receivers count and drop (never a crash); the ``read_*`` field readers are
+every decoder's (plan_message.py's too). Pure: no zenoh here.
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ def unpack(data: bytes) -> dict:
     return obj
 
 
-def _number(obj: dict, key: str) -> float:
+def read_number(obj: dict, key: str) -> float:
+    """The finite number (not a bool) at `key` of a decoded map, as a float."""
     value = obj.get(key)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise MessageError("bad_field", key)
@@ -56,14 +58,16 @@ def _number(obj: dict, key: str) -> float:
     return float(value)
 
 
-def _integer(obj: dict, key: str, low: int = 0) -> int:
+def read_integer(obj: dict, key: str, low: int = 0) -> int:
+    """The integer (not a bool) ≥ `low` at `key` of a decoded map."""
     value = obj.get(key)
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise MessageError("bad_field", key)
     return value
 
 
-def _vector(value: Any, length: int, key: str) -> tuple[float, ...]:
+def read_vector(value: Any, length: int, key: str) -> tuple[float, ...]:
+    """`value` as `length` finite floats; errors name the field `key`."""
     if not isinstance(value, list | tuple) or len(value) != length:
         raise MessageError("bad_field", key)
     out = []
@@ -77,11 +81,11 @@ def _vector(value: Any, length: int, key: str) -> tuple[float, ...]:
 
 
 def _vec2(value: Any, key: str) -> tuple[float, float]:
-    return cast(tuple[float, float], _vector(value, 2, key))
+    return cast(tuple[float, float], read_vector(value, 2, key))
 
 
 def _vec3(value: Any, key: str) -> tuple[float, float, float]:
-    return cast(tuple[float, float, float], _vector(value, 3, key))
+    return cast(tuple[float, float, float], read_vector(value, 3, key))
 
 
 def decode_obstacle(d: Any) -> Obstacle:
@@ -89,24 +93,25 @@ def decode_obstacle(d: Any) -> Obstacle:
         raise MessageError("bad_obstacle")
     kind = d.get("type")
     if kind == "circle":
-        _vector(d.get("center"), 2, "center")
-        if _number(d, "radius") <= 0.0:
+        read_vector(d.get("center"), 2, "center")
+        if read_number(d, "radius") <= 0.0:
             raise MessageError("bad_obstacle", "radius")
     elif kind == "segment":
-        _vector(d.get("start"), 2, "start")
-        _vector(d.get("end"), 2, "end")
+        read_vector(d.get("start"), 2, "start")
+        read_vector(d.get("end"), 2, "end")
     elif kind == "polygon":
         vertices = d.get("vertices")
         if not isinstance(vertices, list) or not 3 <= len(vertices) <= MAX_VERTICES:
             raise MessageError("bad_obstacle", "vertices")
         for v in vertices:
-            _vector(v, 2, "vertices")
+            read_vector(v, 2, "vertices")
     else:
         raise MessageError("bad_obstacle", "type")
     return obstacle_from_dict(d)
 
 
-def _obstacles(obj: dict) -> tuple[Obstacle, ...]:
+def read_obstacles(obj: dict) -> tuple[Obstacle, ...]:
+    """The obstacles list of a decoded map, each one validated."""
     items = obj.get("obstacles")
     if not isinstance(items, list) or len(items) > MAX_OBSTACLES:
         raise MessageError("bad_field", "obstacles")
@@ -139,8 +144,8 @@ class Sense:
         if not isinstance(members, list) or len(members) > MAX_ROBOTS or not all(
                 isinstance(m, int) and not isinstance(m, bool) and m >= 0 for m in members):
             raise MessageError("bad_field", "members")
-        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
-                   _vec3(o.get("pose"), "pose"), _obstacles(o), clock, tuple(members))
+        return cls(read_integer(o, "id"), read_integer(o, "tick"), read_number(o, "t"),
+                   _vec3(o.get("pose"), "pose"), read_obstacles(o), clock, tuple(members))
 
 
 CRC_TAIL = b"\xa3crc\xc4\x04"  # msgpack of the key "crc" and a 4-byte bin header
@@ -185,9 +190,9 @@ class State:
         fast = _plain_state(o)
         if fast is not None:
             return fast
-        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"), _integer(o, "seq"),
-                   _vec3(o.get("pose"), "pose"), _obstacles(o),
-                   _vec2(o.get("velocity"), "velocity"), _number(o, "stamp"))
+        return cls(read_integer(o, "id"), read_integer(o, "tick"), read_number(o, "t"),
+                   read_integer(o, "seq"), _vec3(o.get("pose"), "pose"), read_obstacles(o),
+                   _vec2(o.get("velocity"), "velocity"), read_number(o, "stamp"))
 
 
 def _plain_state(o: dict) -> State | None:
@@ -224,7 +229,7 @@ class Command:
     @classmethod
     def decode(cls, data: bytes) -> Command:
         o = unpack(data)
-        return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
+        return cls(read_integer(o, "id"), read_integer(o, "tick"), read_number(o, "t"),
                    _vec2(o.get("cmd"), "cmd"))
 
 
@@ -251,7 +256,7 @@ class Truth:
         for i in ids:
             if isinstance(i, bool) or not isinstance(i, int):
                 raise MessageError("bad_field", "ids")
-        return cls(_integer(o, "tick"), _number(o, "t"), tuple(ids),
+        return cls(read_integer(o, "tick"), read_number(o, "t"), tuple(ids),
                    tuple(_vec3(p, "poses") for p in poses))
 
 
@@ -261,7 +266,7 @@ def encode_obstacles(obstacles: tuple[Obstacle, ...]) -> bytes:
 
 
 def decode_obstacles(data: bytes) -> tuple[Obstacle, ...]:
-    return _obstacles(unpack(data))
+    return read_obstacles(unpack(data))
 
 
 @dataclass(frozen=True)
@@ -287,8 +292,8 @@ class Event:
             raise MessageError("bad_field", "kind/detail")
         rid = o.get("id")
         if rid is not None:
-            rid = _integer(o, "id")
-        return cls(_number(o, "t"), kind, rid, detail)
+            rid = read_integer(o, "id")
+        return cls(read_number(o, "t"), kind, rid, detail)
 
 
 @dataclass(frozen=True)
@@ -305,7 +310,7 @@ class RunStart:
     @classmethod
     def decode(cls, data: bytes) -> RunStart:
         o = unpack(data)
-        run = cls(_number(o, "t0"), _number(o, "duration"))
+        run = cls(read_number(o, "t0"), read_number(o, "duration"))
         if run.t0 <= 0.0 or run.duration <= 0.0:
             raise MessageError("bad_field", "t0/duration")
         return run
@@ -339,8 +344,8 @@ class LinkReport:
         rejected = o.get("rejected", {})
         if not is_counts(rejected):
             raise MessageError("bad_field", "rejected")
-        delivered = _integer(o, "delivered") if "delivered" in o else None
-        return cls(_integer(o, "id"), _number(o, "t"), links, rejected, delivered)
+        delivered = read_integer(o, "delivered") if "delivered" in o else None
+        return cls(read_integer(o, "id"), read_number(o, "t"), links, rejected, delivered)
 
 
 def is_counts(value: Any) -> bool:

@@ -18,10 +18,10 @@ from zformation.net.messages import (
     MAX_VERTICES,
     VERSION,
     MessageError,
-    _number,
-    _obstacles,
-    _vector,
     pack,
+    read_number,
+    read_obstacles,
+    read_vector,
     unpack,
 )
 
@@ -60,9 +60,9 @@ class PlanMessage:
             raise MessageError("bad_field", "points")
         if not isinstance(o.get("reachable"), bool) or not isinstance(note, str):
             raise MessageError("bad_field", "reachable/note")
-        path = tuple((x, y) for x, y in (_vector(p, 2, "points") for p in points))
-        return cls(_number(o, "t"), cause, path, o["reachable"], note,
-                   _number(o, "inflation"), _obstacles(o))
+        path = tuple((x, y) for x, y in (read_vector(p, 2, "points") for p in points))
+        return cls(read_number(o, "t"), cause, path, o["reachable"], note,
+                   read_number(o, "inflation"), read_obstacles(o))
 
     def summary(self) -> str:
         """One line: what `zformation analyze` and the world print of a plan."""
