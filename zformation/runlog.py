@@ -27,7 +27,7 @@ from mcap.writer import CompressionType, Writer
 
 from zformation.control.geometry import Obstacle
 from zformation.errors import RunLogError
-from zformation.net.keys import parse_robot_key
+from zformation.net import keys
 from zformation.net.messages import MessageError, State, Truth, decode_obstacles, unpack
 
 CONFIG_METADATA = "zformation.config"
@@ -272,7 +272,7 @@ Trajectory = tuple[list[int], list[float], list[int], tuple[int, ...], np.ndarra
 def truth_trajectory(raw: RawLog, fleet: str, last_tick: int) -> Trajectory | None:
     """(ticks, times, log times, ids, poses (T, N, 3)) of the ground truth, None if none."""
     by_tick: dict[int, tuple[int, Truth]] = {}
-    for log_time, data in raw.messages.get(f"zf/{fleet}/world/truth", []):
+    for log_time, data in raw.messages.get(keys.world_key(fleet, "truth"), []):
         try:
             truth = Truth.decode(data)
         except MessageError:
@@ -301,18 +301,17 @@ def states_trajectory(raw: RawLog, fleet: str, last_tick: int) -> Trajectory | N
     holds the pose of its previous one (as its neighbours would); before its first and
     after its last it is NaN, as a robot absent from the truth. A state that fails its
     CRC, is on another robot's key or has a non-finite pose is skipped."""
-    prefix = f"zf/{fleet}/robot/"
     seen: dict[tuple[int, int], tuple[int, State]] = {}
-    for topic, items in raw.messages.items():
-        robot = parse_robot_key(topic) if topic.startswith(prefix) else None
-        if robot is None or robot[1] != "state":
+    for key, items in raw.messages.items():
+        topic = keys.parse_key(key)
+        if topic is None or (topic.fleet, topic.leaf) != (fleet, "state"):
             continue
         for log_time, data in items:
             try:
                 state = State.decode(data)
             except MessageError:
                 continue
-            if (state.id == robot[0] and 0 <= state.tick <= last_tick
+            if (state.id == topic.robot and 0 <= state.tick <= last_tick
                     and all(math.isfinite(v) for v in (*state.pose, state.t))):
                 seen.setdefault((state.tick, state.id), (log_time, state))
     if not seen:
@@ -362,7 +361,7 @@ def read_run_log(path: str | Path, keep_cdr: bool = False) -> RunLog:
                           + (" (the file is truncated)" if raw.truncated else ""))
     ticks, times, log_times, ids, poses = trajectory
     obstacles: tuple[Obstacle, ...] = ()
-    for _, data in raw.messages.get(f"zf/{fleet}/world/obstacles", [])[:1]:
+    for _, data in raw.messages.get(keys.world_key(fleet, "obstacles"), [])[:1]:
         with contextlib.suppress(MessageError):
             obstacles = decode_obstacles(data)
     return RunLog(config=config, ticks=np.array(ticks), times=np.array(times), ids=ids,

@@ -1,8 +1,47 @@
-"""Zenoh key expressions of a fleet (the wire protocol in the README): builders and parsers."""
+"""Zenoh key expressions of a fleet (the wire protocol in the README): builders, parsers, and
+the one registry of the fleet's topics, ``TOPICS`` (leaf → where its key is, decoder), that
+the recorder, the viewer and the run log go by."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
 from zformation.net.cells import Cell
+from zformation.net.messages import (
+    Command,
+    Event,
+    Impair,
+    LinkReport,
+    RunStart,
+    Sense,
+    State,
+    Truth,
+    decode_obstacles,
+)
+from zformation.net.plan_message import PlanMessage
+
+TOPICS: dict[str, tuple[str, Callable[[bytes], Any]]] = {
+    "sense": ("robot", Sense.decode),  # zf/<fleet>/robot/<id>/sense
+    "state": ("robot", State.decode),  # zf/<fleet>/robot/<id>/state/<cx>/<cy>
+    "cmd": ("robot", Command.decode),
+    "links": ("robot", LinkReport.decode),
+    "truth": ("world", Truth.decode),  # zf/<fleet>/world/truth
+    "events": ("world", Event.decode),
+    "obstacles": ("world", decode_obstacles),
+    "plan": ("world", PlanMessage.decode),
+    "impair": ("control", Impair.decode),  # zf/<fleet>/control/impair
+    "start": ("run", RunStart.decode),  # zf/<fleet>/run/start
+}
+
+
+class Topic(NamedTuple):
+    """What a key of one of the fleet's topics says: its fleet, its leaf (a key of TOPICS)
+    and, on a zf/<fleet>/robot/<id>/... key, the robot's id."""
+
+    fleet: str
+    leaf: str
+    robot: int | None
 
 
 def robot_key(fleet: str, robot_id: int | str, leaf: str) -> str:
@@ -30,7 +69,7 @@ def commands(fleet: str) -> str:
 
 
 def world_key(fleet: str, leaf: str) -> str:
-    """zf/<fleet>/world/<leaf>, leaf in truth, obstacles, events, clock."""
+    """zf/<fleet>/world/<leaf>, leaf in truth, obstacles, events, plan."""
     return f"zf/{fleet}/world/{leaf}"
 
 
@@ -85,3 +124,26 @@ def parse_robot_key(key: str) -> tuple[int, str] | None:
             return None
         return int(parts[3]), parts[4]
     return None
+
+
+def parse_key(key: str) -> Topic | None:
+    """The topic of a key of TOPICS (a state's with or without its cell), None for any
+    other key: zf/f/robot/3/state/0/1 is Topic("f", "state", 3), zf/f/world/truth
+    Topic("f", "truth", None)."""
+    parts = key.split("/")
+    robot = parse_robot_key(key)
+    if robot is not None:
+        where, leaf, robot_id = "robot", robot[1], robot[0]
+    elif len(parts) == 4 and parts[0] == "zf":
+        where, leaf, robot_id = parts[2], parts[3], None
+    else:
+        return None
+    if leaf not in TOPICS or TOPICS[leaf][0] != where:
+        return None
+    return Topic(parts[1], leaf, robot_id)
+
+
+def decoder(key: str) -> Callable[[bytes], Any] | None:
+    """The decoder of what is published on `key`, None for a key that is no topic's."""
+    topic = parse_key(key)
+    return None if topic is None else TOPICS[topic.leaf][1]

@@ -144,7 +144,7 @@ class Launcher:
         with open_bus(self.config, self.options, "launch") as bus:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
-            bus.watch_liveliness(f"zf/{fleet}/alive/robot/*", self.inbox.liveliness)
+            bus.watch_liveliness(keys.alive_key(fleet, "robot", "*"), self.inbox.liveliness)
             if world is None:
                 return self.conduct(bus)
             return self.supervise(world)
@@ -155,7 +155,7 @@ class Launcher:
         wall clock, then publish the "end" event the robots and the recorder end on."""
         fleet, config = self.config.scenario.name, self.config
         authority = RunAuthority(config, bus)
-        bus.watch_liveliness(f"zf/{fleet}/alive/recorder", self.inbox.liveliness)
+        bus.watch_liveliness(keys.alive_key(fleet, "recorder"), self.inbox.liveliness)
         bus.publisher(keys.world_key(fleet, "events"))
         alive: set[str] = set()
         joined = Deadline(config.runtime.join_timeout)

@@ -29,19 +29,7 @@ from typing import Protocol
 
 from zformation.config import Config
 from zformation.net import keys
-from zformation.net.messages import (
-    Command,
-    Event,
-    Impair,
-    LinkReport,
-    MessageError,
-    RunStart,
-    Sense,
-    State,
-    Truth,
-    decode_obstacles,
-)
-from zformation.net.plan_message import PlanMessage
+from zformation.net.messages import Event, MessageError
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, say
@@ -52,10 +40,6 @@ from zformation.viz.viewer import Viewer, write_log
 FLUSH_EVERY = 1.0  # s
 FIFO_CAPACITY = 1 << 16  # messages waiting inside Zenoh; beyond, their publishers block
 IDLE_WAIT = 0.002  # s between two drains that found nothing
-DECODERS = {"sense": Sense.decode, "state": State.decode, "cmd": Command.decode,
-            "links": LinkReport.decode, "truth": Truth.decode, "events": Event.decode,
-            "obstacles": decode_obstacles, "impair": Impair.decode, "plan": PlanMessage.decode,
-            "start": RunStart.decode}
 END_GRACE = 10.0  # s at most to keep recording after the world's "end" event, while the
 # world and robots still have liveliness tokens (each leaves after its last message)
 
@@ -89,12 +73,12 @@ class RecorderNode:
             feed = self.bus.subscribe_fifo(keys.fleet_prefix(self.fleet), FIFO_CAPACITY)
             tapped = [self.bus.subscribe_fifo(key_expr, FIFO_CAPACITY)
                       for key_expr in (self.ros2.key_exprs if self.ros2 is not None else ())]
-            self.bus.watch_liveliness(f"zf/{self.fleet}/alive/**", self.inbox.liveliness)
+            self.bus.watch_liveliness(keys.all_alive(self.fleet), self.inbox.liveliness)
             syncs = self.bus.serve(keys.sync_key(self.fleet))
             self.bus.token(keys.alive_key(self.fleet, "recorder"))
             also = (f" and {', '.join(self.ros2.key_exprs)} (ROS 2)" if self.ros2 is not None
                     else "")
-            say("recorder", f"recording zf/{self.fleet}/**{also} to {self.out}")
+            say("recorder", f"recording {keys.fleet_prefix(self.fleet)}{also} to {self.out}")
             status.emit("recorder", "recording", out=str(self.out))
             flush = Deadline(FLUSH_EVERY)
             end: Deadline | None = None
@@ -113,7 +97,7 @@ class RecorderNode:
                 syncs.acknowledge()  # what came before a node's query is in
                 item = self.inbox.get(0.0 if batch else IDLE_WAIT)
                 while item is not None:  # liveliness: who is still up
-                    if not item.key.endswith("/alive/recorder"):
+                    if item.key != keys.alive_key(self.fleet, "recorder"):
                         (self.others.add if item.alive else self.others.discard)(item.key)
                     item = self.inbox.get_nowait()
                 if flush.passed():
@@ -144,8 +128,7 @@ class RecorderNode:
         log.write(key, now, payload)
         if self.viewer:
             write_log(log, self.viewer.take(key, now, payload))
-        robot = keys.parse_robot_key(key)
-        decode = DECODERS.get(robot[1] if robot is not None else key.rsplit("/", 1)[-1])
+        decode = keys.decoder(key)
         if decode is None:
             self.rejected.add("unknown_key")
             return

@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
+from typing import Any
 
 import numpy as np
 import orjson
@@ -36,7 +37,7 @@ from zformation.config import Config
 from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
 from zformation.control.pairs import close_pairs
 from zformation.net import keys
-from zformation.net.messages import Event, LinkReport, MessageError, Truth, decode_obstacles
+from zformation.net.messages import Event, LinkReport, MessageError, Truth
 from zformation.runlog import RunLogWriter
 from zformation.viz import foxglove as fg
 
@@ -102,10 +103,11 @@ class Viewer:
     def __init__(self, config: Config):
         self.config = config
         v, c = config.viewer, config.control
-        fleet = config.scenario.name
-        self.keys = {leaf: keys.world_key(fleet, leaf) for leaf in ("truth", "obstacles",
-                                                                   "events")}
-        self.keys["robot"] = f"zf/{fleet}/robot/"
+        self.fleet = config.scenario.name
+        self.handlers: dict[str, Callable[[Any, int], list[Out]]] = {  # by keys.TOPICS leaf
+            "truth": self.truth, "obstacles": self.set_obstacles,
+            "events": lambda event, log_time: [self.event(event, log_time)],
+            "links": lambda report, log_time: [self.links(report, log_time)]}
         self.columns = {rid: n for n, rid in enumerate(config.ids)}
         self.frames = {rid: f"robot_{rid}" for rid in config.ids}
         self.tf_stride = _stride(c.rate, v.rate)
@@ -129,18 +131,13 @@ class Viewer:
 
     def take(self, key: str, log_time: int, payload: bytes) -> list[Out]:
         """Viewer messages from one raw message; malformed or unrelated ones give none."""
+        topic = keys.parse_key(key)
+        if topic is None or topic.fleet != self.fleet or topic.leaf not in self.handlers:
+            return []
         try:
-            if key == self.keys["truth"]:
-                return self.truth(Truth.decode(payload), log_time)
-            if key == self.keys["obstacles"]:
-                return self.set_obstacles(decode_obstacles(payload), log_time)
-            if key == self.keys["events"]:
-                return [self.event(Event.decode(payload), log_time)]
-            if key.endswith("/links") and key.startswith(self.keys["robot"]):
-                return [self.links(LinkReport.decode(payload), log_time)]
+            return self.handlers[topic.leaf](keys.TOPICS[topic.leaf][1](payload), log_time)
         except MessageError:
-            pass
-        return []
+            return []
 
     def set_obstacles(self, obstacles: tuple[Obstacle, ...], log_time: int) -> list[Out]:
         """The world's obstacles (until they come, the config's)."""
