@@ -1,12 +1,13 @@
 """The project's import rule, checked with `ast` on every module of the package.
 
-The graph points one way: cli → nodes / sim / analysis → net / control / runlog → config
-and its pieces. "Config pieces" are config.py and the pure modules it is built from (the
-types it parses into and the parsers of their own tables); they import no other zformation
-module, so a module that uses `Config` can never be imported by config. Within a layer any
-import is allowed as long as the whole graph has no cycle. Every import counts: a
-function-level import (allowed only in cli.py, which loads a command's modules when it runs)
-or one under ``if TYPE_CHECKING:`` is an edge like any other, so neither can hide a cycle.
+Folders are layers. Each package under zformation/ (and each top-level module: errors.py,
+runlog.py, cli.py, __main__.py) has a layer in ``LAYERS``, and a module may import a module
+of its own package or of a package in a lower layer, never of its own layer or a higher
+one; so no two packages import each other and the package graph has no cycle. Within a
+package any import is allowed as long as the module graph has no cycle either. Every import
+counts: a function-level import (allowed only in cli.py, which loads a command's modules
+when it runs) or one under ``if TYPE_CHECKING:`` is an edge like any other, so neither can
+hide a cycle. No module imports another module's private names.
 """
 
 import ast
@@ -15,22 +16,19 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "zformation"
-CONFIG_PIECES = {
-    "zformation.config",
-    "zformation.config.schema",
-    "zformation.errors",
-    "zformation.control.formation",
-    "zformation.control.geometry",
-    "zformation.control.laws",
-    "zformation.control.sigma",
-    "zformation.config.endpoints",
-    "zformation.config.links",
-    "zformation.config.units",
-}
-LAYERS = {  # top-level name under zformation -> layer; higher layers import lower ones
-    "cli": 3, "__main__": 3,
-    "nodes": 2, "sim": 2, "analysis": 2, "viz": 2,
-    "net": 1, "ros2": 1, "control": 1, "agent": 1, "runlog": 1,
+LAYERS = {  # package (or top-level module) under zformation -> layer, as the README draws it
+    "errors": 0,  # the errors the command line reports in one line
+    "control": 1,  # pure numpy: the laws, σ-norms, kinematics, geometry, templates, pairs
+    "config": 2,  # the scenario config and the pieces it is built from (schema, units, ...)
+    "agent": 3,  # one robot's decisions on a Config: its control step, its planner
+    "net": 4,  # the wire: keys, messages, link impairments, receiving, the Zenoh session
+    "runlog": 5,  # the MCAP run log
+    "analysis": 6, "ros2": 6,  # metrics and plots of a run log; ROS 2 over rmw_zenoh
+    "viz": 7,  # the viewer channels (they plot what the metrics judge)
+    "sim": 8,  # the batch simulation, its world, collisions, lidar, sweeps
+    "nodes": 9,  # the processes: world, robot, recorder, view, launch
+    "cli": 10,  # the command line
+    "__main__": 11,  # python -m zformation
 }
 LAZY_IMPORTS_ALLOWED = {"zformation.cli"}
 
@@ -46,6 +44,11 @@ def _modules() -> dict[str, ast.Module]:
 
 
 MODULES = _modules()
+
+
+def _package(module: str) -> str:
+    """The package (or top-level module) under zformation that `module` belongs to."""
+    return module.split(".")[1] if "." in module else ""
 
 
 def _target(node: ast.Import | ast.ImportFrom) -> list[str]:
@@ -77,49 +80,63 @@ def _imports(tree: ast.Module) -> list[tuple[str, ast.stmt, bool]]:
     return found
 
 
-def _layer(module: str) -> int:
-    if module in CONFIG_PIECES:
-        return 0
-    top = module.split(".")[1] if "." in module else ""
-    assert top in LAYERS, f"{module}: give its package a layer in tests/test_imports.py"
-    return LAYERS[top]
-
-
 EDGES = sorted({(src, dst) for src, tree in MODULES.items()
                 for dst, _, _ in _imports(tree) if dst in MODULES and dst != "zformation"})
+PACKAGE_EDGES: dict[tuple[str, str], list[str]] = {}  # (src, dst) package -> module edges
+for _src, _dst in EDGES:
+    if _package(_src) != _package(_dst):
+        PACKAGE_EDGES.setdefault((_package(_src), _package(_dst)), []).append(
+            f"{_src} -> {_dst}")
 
 
-@pytest.mark.parametrize(("src", "dst"), EDGES, ids=[f"{s}->{d}" for s, d in EDGES])
-def test_no_import_points_upward(src, dst):
-    assert _layer(dst) <= _layer(src), f"{src} (layer {_layer(src)}) imports {dst} " \
-                                       f"(layer {_layer(dst)})"
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """A cycle of the directed graph, as the nodes along it, or None."""
+    state: dict[str, str] = {}
+
+    def visit(node: str, path: list[str]) -> list[str] | None:
+        state[node] = "open"
+        for dst in sorted(graph[node]):
+            if state.get(dst) == "open":
+                return path[path.index(dst):] + [dst]
+            if dst not in state and (found := visit(dst, [*path, dst])):
+                return found
+        state[node] = "done"
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node, [node])):
+            return found
+    return None
 
 
-def test_config_pieces_import_only_pieces():
-    for src, dst in EDGES:
-        if src in CONFIG_PIECES:
-            assert dst in CONFIG_PIECES, f"{src} imports {dst}, which is not a config piece"
+def test_every_package_has_a_layer():
+    packages = {_package(m) for m in MODULES} - {""}
+    assert packages <= set(LAYERS), \
+        f"give {sorted(packages - set(LAYERS))} a layer in tests/test_imports.py"
 
 
-def test_the_graph_has_no_cycle():
+@pytest.mark.parametrize(("src", "dst"), sorted(PACKAGE_EDGES),
+                         ids=[f"{s}->{d}" for s, d in sorted(PACKAGE_EDGES)])
+def test_a_package_imports_only_lower_layers(src, dst):
+    assert LAYERS[dst] < LAYERS[src], (
+        f"{src} (layer {LAYERS[src]}) imports {dst} (layer {LAYERS[dst]}): "
+        + ", ".join(PACKAGE_EDGES[src, dst]))
+
+
+def test_no_two_packages_import_each_other():
+    graph: dict[str, set[str]] = {p: set() for p in LAYERS}
+    for src, dst in PACKAGE_EDGES:
+        graph[src].add(dst)
+    cycle = _cycle(graph)
+    assert cycle is None, "package cycle: " + " -> ".join(cycle or [])
+
+
+def test_the_module_graph_has_no_cycle():
     graph: dict[str, set[str]] = {m: set() for m in MODULES}
     for src, dst in EDGES:
         graph[src].add(dst)
-    state: dict[str, str] = {}
-
-    def visit(module: str, path: list[str]) -> None:
-        state[module] = "open"
-        for dst in sorted(graph[module]):
-            if state.get(dst) == "open":
-                cycle = path[path.index(dst):] + [dst] if dst in path else [module, dst]
-                pytest.fail("import cycle: " + " -> ".join(cycle))
-            if dst not in state:
-                visit(dst, [*path, dst])
-        state[module] = "done"
-
-    for module in sorted(graph):
-        if module not in state:
-            visit(module, [module])
+    cycle = _cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
 
 def test_no_hidden_imports():
@@ -133,11 +150,46 @@ def test_no_hidden_imports():
                 pytest.fail(f"{module}:{node.lineno}: an import under TYPE_CHECKING")
 
 
+def _private_uses(tree: ast.Module) -> list[tuple[int, str]]:
+    """(line, name) of every private name (``_x``, not ``__x__``) this module takes from
+    another zformation module: imported from it, or read off it as an attribute."""
+    found, aliases = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("zformation"):
+            for a in node.names:
+                if f"{node.module}.{a.name}" in MODULES:
+                    aliases.add(a.asname or a.name)
+                elif a.name.startswith("_") and not a.name.endswith("__"):
+                    found.append((node.lineno, f"{node.module}.{a.name}"))
+        elif isinstance(node, ast.Import):
+            aliases.update(a.asname for a in node.names
+                           if a.asname and a.name.startswith("zformation."))
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                and node.value.id in aliases and node.attr.startswith("_")
+                and not node.attr.endswith("__")):
+            found.append((node.lineno, f"{node.value.id}.{node.attr}"))
+    return found
+
+
+def test_no_module_takes_another_ones_private_names():
+    taken = [f"{module}:{line} {name}" for module, tree in MODULES.items()
+             for line, name in _private_uses(tree)]
+    assert not taken, taken
+
+
 def test_the_rule_sees_every_import():
-    """The checker itself: it finds the edges this file's docstring promises exist."""
+    """The checker itself: it finds the edges this file's docstring promises exist, and the
+    private-name check finds both ways of taking one."""
     assert ("zformation.config", "zformation.config.links") in EDGES
     assert ("zformation.cli", "zformation.nodes.launch") in EDGES  # function-level
     assert ("zformation.net.zenoh_session", "zformation.config.endpoints") in EDGES
+    assert ("nodes", "net") in PACKAGE_EDGES and ("net", "config") in PACKAGE_EDGES
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    taken = ast.parse("from zformation.net.messages import _vec2\n"
+                      "from zformation.net import keys\nkeys._private\n")
+    assert [name for _, name in _private_uses(taken)] == [
+        "zformation.net.messages._vec2", "keys._private"]
 
 
 def test_the_robot_core_and_the_batch_path_load_no_zenoh():
