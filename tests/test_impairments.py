@@ -374,9 +374,12 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     assert grid == sorted((d, loss, c, "0") for d in (0.0, 200.0) for loss in (0.0, 0.5)
                           for c in ("none", "extrapolate"))
     for r in rows:
+        name = f"d{float(r['delay_ms']):g}_l{float(r['loss']):g}_{r['compensation']}_s{r['seed']}"
+        counted = compute_metrics(read_run_log(out / "runs" / f"{name}.mcap")).collisions
+        assert int(r["collisions"]) == counted, (r, counted)  # what `analyze` counts in its log
         if float(r["delay_ms"]) == 0 and float(r["loss"]) == 0:
-            assert r["formed"] == "True", r  # the clean run is the reference
-        assert r["formed"] in ("True", "False") and int(r["collisions"]) >= 0
+            assert r["formed"] == "True" and counted == 0, r  # the clean run is the reference
+        assert r["formed"] in ("True", "False")
     figure = out / "sweep.png"
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
