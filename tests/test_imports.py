@@ -11,6 +11,7 @@ hide a cycle. No module imports another module's private names.
 """
 
 import ast
+from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
@@ -123,20 +124,20 @@ def test_a_package_imports_only_lower_layers(src, dst):
         + ", ".join(PACKAGE_EDGES[src, dst]))
 
 
-def test_no_two_packages_import_each_other():
-    graph: dict[str, set[str]] = {p: set() for p in LAYERS}
-    for src, dst in PACKAGE_EDGES:
+def _assert_no_cycle(nodes: Iterable[str], edges: Iterable[tuple[str, str]], what: str) -> None:
+    graph: dict[str, set[str]] = {n: set() for n in nodes}
+    for src, dst in edges:
         graph[src].add(dst)
     cycle = _cycle(graph)
-    assert cycle is None, "package cycle: " + " -> ".join(cycle or [])
+    assert cycle is None, f"{what} cycle: " + " -> ".join(cycle or [])
+
+
+def test_no_two_packages_import_each_other():
+    _assert_no_cycle(LAYERS, PACKAGE_EDGES, "package")
 
 
 def test_the_module_graph_has_no_cycle():
-    graph: dict[str, set[str]] = {m: set() for m in MODULES}
-    for src, dst in EDGES:
-        graph[src].add(dst)
-    cycle = _cycle(graph)
-    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+    _assert_no_cycle(MODULES, EDGES, "import")
 
 
 def test_no_hidden_imports():

@@ -1,7 +1,9 @@
 """The two control laws (zformation.control.laws), the neighbour graph (control.pairs) and
 the robot controller (agent.robot)."""
 
+import contextlib
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +105,17 @@ def test_robot_velocity_ignores_robots_out_of_range():
 # --- neighbour graph (eq. 1) ---------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def dense_path() -> Iterator[None]:
+    """Force the dense neighbour search, whatever the number of points."""
+    original = pairs.DENSE_NEIGHBOUR_LIMIT
+    pairs.DENSE_NEIGHBOUR_LIMIT = 10**6
+    try:
+        yield
+    finally:
+        pairs.DENSE_NEIGHBOUR_LIMIT = original
+
+
 @settings(max_examples=15, deadline=None)
 @given(st.integers(97, 220), st.floats(0.5, 4.0), st.integers(0, 2**32 - 1))
 def test_kd_tree_neighbours_match_brute_force(n, c, seed):
@@ -118,12 +131,8 @@ def test_kd_tree_neighbours_match_brute_force(n, c, seed):
 def test_dense_and_kd_tree_paths_agree(n, c, seed):
     p = np.random.default_rng(seed).uniform(0.0, 25.0, size=(n, 2))
     kd = neighbour_edges(p, c)
-    original = pairs.DENSE_NEIGHBOUR_LIMIT
-    try:
-        pairs.DENSE_NEIGHBOUR_LIMIT = 10**6  # force the dense path on the same points
+    with dense_path():
         dense = neighbour_edges(p, c)
-    finally:
-        pairs.DENSE_NEIGHBOUR_LIMIT = original
     np.testing.assert_array_equal(kd[0], dense[0])
     np.testing.assert_array_equal(kd[1], dense[1])
 
@@ -137,12 +146,8 @@ def test_close_pairs_are_the_neighbour_graph_once_each_way(n, c, seed):
     i_idx, j_idx = neighbour_edges(p, c)
     assert kd.tolist() == sorted([i, j] for i, j in zip(i_idx.tolist(), j_idx.tolist(),
                                                          strict=True) if i < j)
-    original = pairs.DENSE_NEIGHBOUR_LIMIT
-    try:
-        pairs.DENSE_NEIGHBOUR_LIMIT = 10**6  # force the dense path on the same points
+    with dense_path():
         dense = close_pairs(p, c)
-    finally:
-        pairs.DENSE_NEIGHBOUR_LIMIT = original
     np.testing.assert_array_equal(kd, dense)
 
 
