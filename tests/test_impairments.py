@@ -25,13 +25,13 @@ from conftest import NO_VIEWER, pick_free_port
 from fleet import FIG5, FLEET, IDS, endpoint, events_of, launched, net_set, zf
 
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
-from zformation.analysis.sweep import COLUMNS
 from zformation.config import NetworkConfig, load_config
 from zformation.control.geometry import obstacle_from_dict
 from zformation.net.messages import Command, Impair, LinkReport, MessageError, State, unpack
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLog, read_run_log
 from zformation.sim.batch import run_batch
+from zformation.sim.sweep import COLUMNS
 
 Z = 5.0  # standard errors allowed in the statistical checks
 STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
@@ -374,9 +374,12 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
     assert grid == sorted((d, loss, c, "0") for d in (0.0, 200.0) for loss in (0.0, 0.5)
                           for c in ("none", "extrapolate"))
     for r in rows:
+        name = f"d{float(r['delay_ms']):g}_l{float(r['loss']):g}_{r['compensation']}_s{r['seed']}"
+        counted = compute_metrics(read_run_log(out / "runs" / f"{name}.mcap")).collisions
+        assert int(r["collisions"]) == counted, (r, counted)  # what `analyze` counts in its log
         if float(r["delay_ms"]) == 0 and float(r["loss"]) == 0:
-            assert r["formed"] == "True", r  # the clean run is the reference
-        assert r["formed"] in ("True", "False") and int(r["collisions"]) >= 0
+            assert r["formed"] == "True" and counted == 0, r  # the clean run is the reference
+        assert r["formed"] in ("True", "False")
     figure = out / "sweep.png"
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -13,8 +13,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from zformation.config import Config
+from zformation.config.endpoints import NetOptions
 from zformation.errors import ConfigError, RunLogError
-from zformation.net.endpoints import NetOptions
 from zformation.nodes import status
 
 EXIT_BAD_INPUT = 2
@@ -416,7 +416,7 @@ def _bare_number(text: str) -> float | None:
 def _delays_ms(text: str) -> list[float]:
     """--delay as [links] delay reads it ("400ms", "0.4s"). A bare number other than 0 is
     refused: [links] reads it as seconds, and this option used to read milliseconds."""
-    from zformation.net.units import parse_duration
+    from zformation.config.units import parse_duration
 
     out = []
     for item in _items(text, "--delay"):
@@ -430,7 +430,7 @@ def _delays_ms(text: str) -> list[float]:
 
 def _losses(text: str) -> list[float]:
     """--loss as [links] loss reads it: fractions (0.1) or percentages ("10%")."""
-    from zformation.net.units import parse_probability
+    from zformation.config.units import parse_probability
 
     return [parse_probability(item if (number := _bare_number(item)) is None else number,
                               "--loss") for item in _items(text, "--loss")]
@@ -438,7 +438,7 @@ def _losses(text: str) -> list[float]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from zformation.analysis.plots import plot_sweep
-    from zformation.analysis.sweep import run_sweep
+    from zformation.sim.sweep import run_sweep
 
     delays = _delays_ms(args.delay)
     losses = _losses(args.loss)
@@ -462,8 +462,8 @@ def cmd_impair(args: argparse.Namespace) -> int:
     import tomllib
 
     from zformation.config import NetworkConfig
+    from zformation.config.links import LinkParams, apply_change
     from zformation.net import keys
-    from zformation.net.links import LinkParams, apply_change
     from zformation.net.messages import Impair
     from zformation.net.zenoh_session import Bus, zenoh_config
 

@@ -1,6 +1,6 @@
 """`zf/<fleet>/world/plan`: the planner's path, for the log and viewers (never for control).
 
-Every robot computes its plan itself (``zformation.control.planner``); the world publishes
+Every robot computes its plan itself (``zformation.agent.planner``); the world publishes
 the first plan once, the batch simulation every plan and replan its fleet made. Fields:
 ``t``, ``cause`` ("start", "replan" or "stuck"), ``points`` [[x, y], …], ``reachable``,
 ``note`` (why a target is unreachable, or why the fleet is stuck), ``inflation`` [m] and
@@ -11,17 +11,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from zformation.agent.planner import Plan, initial_plan
 from zformation.config import Config
 from zformation.control.geometry import Obstacle
-from zformation.control.planner import Plan, initial_plan
 from zformation.net.messages import (
     MAX_VERTICES,
     VERSION,
     MessageError,
-    _number,
-    _obstacles,
-    _vector,
     pack,
+    read_number,
+    read_obstacles,
+    read_vector,
     unpack,
 )
 
@@ -60,9 +60,9 @@ class PlanMessage:
             raise MessageError("bad_field", "points")
         if not isinstance(o.get("reachable"), bool) or not isinstance(note, str):
             raise MessageError("bad_field", "reachable/note")
-        path = tuple((x, y) for x, y in (_vector(p, 2, "points") for p in points))
-        return cls(_number(o, "t"), cause, path, o["reachable"], note,
-                   _number(o, "inflation"), _obstacles(o))
+        path = tuple((x, y) for x, y in (read_vector(p, 2, "points") for p in points))
+        return cls(read_number(o, "t"), cause, path, o["reachable"], note,
+                   read_number(o, "inflation"), read_obstacles(o))
 
     def summary(self) -> str:
         """One line: what `zformation analyze` and the world print of a plan."""

@@ -22,8 +22,8 @@ from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
+from zformation.agent.robot import RobotController
 from zformation.config import Config
-from zformation.control.robot import RobotController
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State

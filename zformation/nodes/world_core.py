@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from zformation.config import Config
+from zformation.config.links import LinkParams, apply_change
 from zformation.errors import ConfigError
 from zformation.net import keys
 from zformation.net.cells import pose_cell, window
-from zformation.net.links import LinkParams, apply_change
 from zformation.net.messages import (
     Command,
     Event,
