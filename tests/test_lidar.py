@@ -146,7 +146,7 @@ def test_noise_is_gaussian_on_the_hits():
        st.floats(-np.pi, np.pi))
 def test_any_circle_returns_lie_on_it(cx, cy, radius, heading):
     if np.hypot(cx, cy) < radius + 0.2:
-        cx += 2.0 * radius + 0.2
+        cx += np.copysign(2.0 * radius + 0.2, cx)  # away from the scanner, never onto it
     ranges = scan_ranges((0.0, 0.0, heading), SPEC, [Circle((cx, cy), radius)])
     expected = circle_ranges((0, 0), heading, (cx, cy), radius)
     expected = np.where(expected > SPEC.range_max, np.inf, expected)
