@@ -13,8 +13,11 @@ x-tls-ca: &ca ./tls/fleet/ca.crt:/etc/zformation/tls/ca.crt:ro
 
 services:
   router:
-    command: ["router", "--zenoh-config", "/etc/zformation/zenoh/router-tls.json5"]
+    # The fleet's config: the router sheds floods on its keys (zformation router-config)
+    command: ["router", "/configs/paper_fig5.toml", "--clock", "realtime",
+              "--zenoh-config", "/etc/zformation/zenoh/router-tls.json5"]
     volumes:
+      - ../configs:/configs:ro
       - *ca
       - ./tls/fleet/router.crt:/etc/zformation/tls/router.crt:ro
       - ./tls/fleet/router.key:/etc/zformation/tls/router.key:ro

@@ -152,10 +152,29 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("router", help="a Zenoh router: the hub that `launch` starts, or "
                                       "that of a deployment across machines")
+    p.add_argument("config", nargs="?", default=None,
+                   help="scenario TOML file: shed floods on its fleet's keys (router-config)")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a config value (TOML syntax)")
+    _clock_arg(p)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
     p.add_argument("--json", action="store_true", help=JSON_HELP)
+
+    p = sub.add_parser("router-config", help="print the Zenoh router config of a fleet: "
+                                             "its listen endpoints and what it sheds "
+                                             "(size and rate caps, priorities)")
+    _config_args(p)
+    _clock_arg(p)
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (default: the config's network.world_listen)")
     return parser
+
+
+def _clock_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="the runs it carries: the rate caps allow the fastest of them "
+                        "(lockstep, the default, runs ticks as fast as the fleet computes)")
 
 
 def default_run_path(name: str) -> Path:
@@ -496,18 +515,38 @@ def cmd_impair(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router_config(args: argparse.Namespace) -> int:
+    from zformation.config import load_config
+    from zformation.net.shedding import router_config
+
+    config = load_config(args.config, args.overrides)
+    command = " ".join(["zformation router-config", args.config,
+                        *(f"--set {o}" for o in args.overrides), "--clock", args.clock,
+                        *(f"--listen {e}" for e in args.listen)])
+    print(router_config(config, args.clock, tuple(args.listen), command), end="")
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
-    from zformation.config import NetworkConfig
+    from zformation.config import NetworkConfig, load_config
+    from zformation.net.shedding import interceptors
     from zformation.net.zenoh_session import Bus, listen_endpoints, zenoh_config
     from zformation.nodes.common import say, stop_event
 
     options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
+    shedding = None
+    if args.config is not None:
+        shedding = interceptors(load_config(args.config, args.overrides), args.clock)
+    elif args.overrides:
+        raise ConfigError("--set", "needs a scenario config file")
     stop = stop_event()
-    config = zenoh_config(NetworkConfig(), options, "router")
+    config = zenoh_config(NetworkConfig(), options, "router", shedding)
     with Bus(config):
         endpoints = listen_endpoints(config)
-        say("router", f"Zenoh router listening on {', '.join(endpoints)}")
-        status.emit("router", "listening", endpoints=endpoints)
+        say("router", f"Zenoh router listening on {', '.join(endpoints)}"
+                      + ("" if shedding is None else f"; shedding floods on the keys of "
+                                                     f"fleet {args.config}"))
+        status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None)
         while not stop.wait(0.5):
             pass
     return 0
@@ -515,7 +554,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": cmd_world,
             "robot": cmd_robot, "record": cmd_record, "launch": cmd_launch, "view": cmd_view,
-            "router": cmd_router, "impair": cmd_impair, "export": cmd_export,
+            "router": cmd_router, "router-config": cmd_router_config, "impair": cmd_impair,
+            "export": cmd_export,
             "sweep": cmd_sweep}
 
 

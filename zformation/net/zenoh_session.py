@@ -20,13 +20,18 @@ import zenoh
 from zformation.config import NetworkConfig
 from zformation.config.endpoints import NetOptions, check_endpoint
 from zformation.errors import ConfigError
+from zformation.net import keys
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
+PRIORITY = {"data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
+            "data_low": zenoh.Priority.DATA_LOW}
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 
-def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zenoh.Config:
-    """A Zenoh config for `role` ("world", "router" or any other node).
+def zenoh_config(network: NetworkConfig, options: NetOptions, role: str,
+                 shedding: dict[str, Any] | None = None) -> zenoh.Config:
+    """A Zenoh config for `role` ("world", "router" or any other node); `shedding`: the
+    interceptors of a router (``zformation.net.shedding``), over those of a config file.
 
     Default on one machine: the world listens on network.world_listen, the others connect
     there as clients, and the world, unless told where to connect, is a router for them
@@ -64,6 +69,11 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str) -> zeno
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    for key, value in (shedding or {}).items():
+        if key == "qos":
+            config.insert_json5("qos/network", json.dumps(value["network"]))
+        else:
+            config.insert_json5(key, json.dumps(value))
     return config
 
 
@@ -154,13 +164,14 @@ class Bus:
         stalls that tick. Not express by default: Zenoh batches what is put on one link
         while its last write is under way (a lockstep world's senses leave in 0.1 ms
         instead of 1.9 ms, a phase group's states travel together), and sends at once
-        otherwise; express: never batched."""
+        otherwise; express: never batched. Its priority is its topic's (keys.PRIORITIES)."""
         pub = self._publishers.get(key)
         if pub is None:
             # block, never drop: the run log must lose nothing
             pub = self._session.declare_publisher(key,
                                                   congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE,
+                                                  priority=PRIORITY[keys.priority(key)],
                                                   express=express)
             self._publishers[key] = pub
         return pub
@@ -208,8 +219,10 @@ class Bus:
 
     def ask(self, key: str, timeout: float) -> bool:
         """Query `key`; True once a reply came, False if none within `timeout` s. A query
-        travels each link behind what this session published before it."""
-        replies = self._session.get(key, timeout=timeout)
+        travels each link behind what this session published before it (at the lowest
+        priority of the fleet's topics)."""
+        replies = self._session.get(key, timeout=timeout,
+                                    priority=PRIORITY[keys.SYNC_PRIORITY])
         return any(reply.ok is not None for reply in replies)
 
     def fetch(self, key: str, timeout: float) -> list[bytes]:

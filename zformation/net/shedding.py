@@ -1,0 +1,125 @@
+"""What a fleet's router sheds: Zenoh's own interceptors, derived from a Config (issue 20).
+
+A flood (a broken robot, a misconfigured laptop, an account that passes the ACL) should
+cost the rest of the fleet nothing but CPU. The router gets three kinds of rule, on what
+its clients send it (ingress):
+
+* ``low_pass_filter``: no put on a fleet key larger than SIZE_MARGIN times the largest
+  legitimate message of its topic (never under SIZE_FLOOR), the sizes computed from the
+  config (its obstacles, its fleet size, its plan);
+* ``downsampling``: no per-robot key (state, cmd, sense, links) nor the truth carries more
+  than a cap: RATE_MARGIN times the control rate in real time, LOCKSTEP_RATE in lockstep
+  (whose ticks run as fast as the fleet computes). Zenoh's downsampler lets a message
+  through when 1/cap has passed since the last one on its rule, so every key has a rule of
+  its own;
+* ``qos/network``: the priorities of ``keys.PRIORITIES`` (the control loop before the
+  logs), so that a client cannot lift its traffic above the fleet's control.
+
+Events, impairs, the obstacles, the plan and the run's start are never downsampled: they
+come in bursts (the joins before the start, collisions) or once.
+"""
+
+from __future__ import annotations
+
+import json
+
+from zformation.config import Config
+from zformation.control.geometry import Circle
+from zformation.net import keys
+from zformation.net.messages import Sense, State, Truth, encode_obstacles
+from zformation.net.plan_message import first_plan
+
+LOCKSTEP_RATE = 5000.0  # Hz: a per-robot key's cap in lockstep (no tick takes under 0.2 ms)
+RATE_MARGIN = 50.0  # real time: a per-robot key may carry this many times the control rate
+SIZE_MARGIN = 2.0  # a put may be this many times the largest legitimate one of its topic ...
+SIZE_FLOOR = 16 * 1024  # ... and never less than this, bytes
+SCAN_OBSTACLES = 360  # what a robot's LaserScan (one obstacle a beam, at most) adds
+OVERHEAD = 1024  # bytes on top of every estimate: keys of the map, a long fleet name
+
+RATE_LIMITED = ("state", "cmd", "sense", "links")  # per robot; and the world's truth
+
+
+def largest_messages(config: Config) -> dict[str, int]:
+    """The largest legitimate payload of each topic of TOPICS, in bytes (an estimate from
+    above: every obstacle of the map in one state, every robot in one sense and truth)."""
+    n, ids = len(config.ids), config.ids
+    obstacles = config.obstacles
+    if any(config.body_of(rid).scan for rid in ids):
+        obstacles = obstacles + tuple(Circle((1e9, 1e9), 1e9) for _ in range(SCAN_OBSTACLES))
+    pose = (-1e9, -1e9, -3.2)
+    state = State(max(ids), 2**40, 1e9, 2**40, pose, obstacles, (-1e9, 1e9), 1e18)
+    sense = Sense(max(ids), 2**40, 1e9, pose, obstacles, "realtime", tuple(ids))
+    truth = Truth(2**40, 1e9, tuple(ids), (pose,) * n)
+    plan = first_plan(config)
+    small = OVERHEAD  # a command, an event, an impair, a run's start
+    sizes = {leaf: small for leaf in keys.TOPICS}
+    sizes.update(state=len(state.encode()), sense=len(sense.encode()),
+                 truth=len(truth.encode()), links=small + 256 * n,
+                 obstacles=len(encode_obstacles(config.obstacles)),
+                 plan=len(plan.encode()) if plan is not None else small)
+    return {leaf: size + OVERHEAD for leaf, size in sizes.items()}
+
+
+def size_limits(config: Config) -> dict[str, int]:
+    """leaf → the largest put the router lets through on its keys, bytes."""
+    return {leaf: max(SIZE_FLOOR, int(SIZE_MARGIN * size))
+            for leaf, size in largest_messages(config).items()}
+
+
+def rate_cap(config: Config, clock: str) -> float:
+    """Hz: what one per-robot key (or the truth) may carry in a run of `clock`."""
+    return LOCKSTEP_RATE if clock == "lockstep" else RATE_MARGIN * config.control.rate
+
+
+def topic_key(fleet: str, leaf: str, robot: int | str = "*") -> str:
+    """The key expression of a topic of TOPICS (robot "*": every robot's)."""
+    where = keys.TOPICS[leaf][0]
+    if where == "robot":
+        key = keys.robot_key(fleet, robot, leaf)
+        return key + "/**" if leaf == "state" else key
+    return f"zf/{fleet}/{where}/{leaf}"
+
+
+def interceptors(config: Config, clock: str) -> dict[str, object]:
+    """The router's shedding rules: Zenoh config keys (top level) → their values."""
+    fleet = config.scenario.name
+    by_limit: dict[int, list[str]] = {}
+    for leaf, limit in sorted(size_limits(config).items()):
+        by_limit.setdefault(limit, []).append(topic_key(fleet, leaf))
+    by_limit.setdefault(max(by_limit), []).append(keys.fleet_prefix(fleet))  # any other key
+    low_pass = [{"id": f"size-{limit}", "flows": ["ingress"], "messages": ["put"],
+                 "key_exprs": key_exprs, "size_limit": limit}
+                for limit, key_exprs in sorted(by_limit.items())]
+    cap = rate_cap(config, clock)
+    rules = [{"key_expr": topic_key(fleet, leaf, rid), "freq": cap}
+             for rid in config.ids for leaf in RATE_LIMITED]
+    rules.append({"key_expr": topic_key(fleet, "truth"), "freq": cap})
+    downsampling = [{"id": "rates", "flows": ["ingress"], "messages": ["put"],
+                     "rules": rules}]
+    by_priority: dict[str, list[str]] = {}
+    for leaf in sorted(keys.TOPICS):
+        by_priority.setdefault(keys.PRIORITIES[leaf], []).append(topic_key(fleet, leaf))
+    qos = [{"id": f"priority-{priority}", "flows": ["ingress"], "messages": ["put"],
+            "key_exprs": key_exprs, "overwrite": {"priority": priority}}
+           for priority, key_exprs in sorted(by_priority.items())]
+    qos.append({"id": "priority-sync", "flows": ["ingress"], "messages": ["query"],
+                "key_exprs": [keys.sync_key(fleet)],
+                "overwrite": {"priority": keys.SYNC_PRIORITY}})
+    return {"low_pass_filter": low_pass, "downsampling": downsampling,
+            "qos": {"network": qos}}
+
+
+def router_config(config: Config, clock: str, listen: tuple[str, ...], command: str) -> str:
+    """The Zenoh config file (JSON5) of the fleet's router: `listen` (default the config's
+    network.world_listen), no multicast scouting, and the shedding rules."""
+    body: dict[str, object] = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen or config.network.world_listen)},
+        "scouting": {"multicast": {"enabled": False}},
+        **interceptors(config, clock),
+    }
+    return (f"// Zenoh router of fleet '{config.scenario.name}' ({len(config.ids)} robots, "
+            f"{clock} runs): it sheds floods (zformation/net/shedding.py).\n"
+            f"// GENERATED by: {command}\n"
+            f"// Do not edit by hand; zformation router CONFIG applies the same rules.\n"
+            + json.dumps(body, indent=2) + "\n")
