@@ -32,6 +32,9 @@ LAYERS = {  # package (or top-level module) under zformation -> layer, as the RE
     "__main__": 11,  # python -m zformation
 }
 LAZY_IMPORTS_ALLOWED = {"zformation.cli"}
+# The one named place of a lazy import of an optional heavy dependency: the planner loads
+# its geometry (shapely) with its first plan, so that a robot without a planner never does.
+HEAVY_LAZY = {("zformation.agent.planner", "zformation.agent.paths")}
 
 
 def _module_name(path: Path) -> str:
@@ -144,7 +147,7 @@ def test_no_hidden_imports():
     """No function-level zformation import outside cli.py, no TYPE_CHECKING-only import."""
     for module, tree in MODULES.items():
         for dst, node, top in _imports(tree):
-            assert top or module in LAZY_IMPORTS_ALLOWED, \
+            assert top or module in LAZY_IMPORTS_ALLOWED or (module, dst) in HEAVY_LAZY, \
                 f"{module}:{node.lineno} imports {dst} inside a function"
         for node in ast.walk(tree):
             if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
@@ -204,3 +207,23 @@ def test_the_cores_and_the_batch_path_load_no_zenoh():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"
+
+
+@pytest.mark.parametrize(("module", "planner", "heavy"), [
+    ("zformation.nodes.robot", "none", False), ("zformation.nodes.world", "none", False),
+    ("zformation.nodes.recorder", "none", False), ("zformation.nodes.robot", "path", True)])
+def test_processes_load_heavy_dependencies_only_when_they_use_them(module, planner, heavy):
+    """shapely (the planner's geometry) loads with the first plan, matplotlib only to draw:
+    a robot, world or recorder of a fleet without a planner loads neither."""
+    import subprocess
+    import sys
+
+    config = Path(__file__).resolve().parent.parent / "configs" / (
+        "planner_fig5.toml" if planner == "path" else "paper_fig5.toml")
+    code = (f"import sys, {module}; from zformation.config import load_config; "
+            f"from zformation.agent.robot import RobotController; "
+            f"RobotController(0, load_config({str(config)!r})); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'shapely', 'matplotlib'}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == ("['shapely']" if heavy else "[]"), out

@@ -14,7 +14,8 @@ import shapely
 from conftest import NO_VIEWER
 from fleet import net_set, zf
 
-from zformation.agent.planner import grown, initial_plan, shortest_path
+from zformation.agent.paths import grown, shortest_path
+from zformation.agent.planner import initial_plan
 from zformation.agent.robot import NeighbourView, RobotController
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config, parse_config

@@ -29,7 +29,8 @@ from zformation.net import keys
 from zformation.net.messages import Sense, State, Truth, encode_obstacles
 from zformation.net.plan_message import first_plan
 
-LOCKSTEP_RATE = 5000.0  # Hz: a per-robot key's cap in lockstep (no tick takes under 0.2 ms)
+LOCKSTEP_RATE = 10_000.0  # Hz: a per-robot key's cap in lockstep (bench/bench_flood.py: its
+# fastest tick took 1.1 ms, two states of a robot came 0.57 ms apart at the recorder)
 RATE_MARGIN = 50.0  # real time: a per-robot key may carry this many times the control rate
 SIZE_MARGIN = 2.0  # a put may be this many times the largest legitimate one of its topic ...
 SIZE_FLOOR = 16 * 1024  # ... and never less than this, bytes

@@ -1,0 +1,189 @@
+"""Floods (issue 20): a 4-robot run of paper_fig5 in the routed star while one
+client floods every fleet key it can reach (bench/flooder.py), with and without the
+router's shedding (zformation/net/shedding.py), beside the same run without a flood.
+
+Reports per case: the run's wall time (the world's start to end status events), whether
+its truth equals the batch run's (1e-6 m), what the world and the robots refused, what
+the flooder put, and the run's fastest tick and closest same-key states at the recorder
+(what LOCKSTEP_RATE must allow). Usage:
+
+    python bench/bench_flood.py [--clock lockstep|realtime] [--duration 20] [--repeat 1] \
+        [--nice 0] [--out bench/results/flood.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+from machine import machine_facts  # noqa: E402
+
+from zformation.config import load_config  # noqa: E402
+from zformation.net import keys  # noqa: E402
+from zformation.net.messages import Event, MessageError, State, Truth  # noqa: E402
+from zformation.runlog import read_raw, read_run_log  # noqa: E402
+from zformation.sim.batch import run_batch  # noqa: E402
+
+FIG5 = ROOT / "configs" / "paper_fig5.toml"
+IDS = (0, 1, 2, 3)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def zf(*args: object) -> list[str]:
+    return [sys.executable, "-m", "zformation", *map(str, args)]
+
+
+def status_events(text: str) -> list[dict]:
+    events = []
+    for line in text.splitlines():
+        if line.startswith("{"):
+            with contextlib.suppress(json.JSONDecodeError):
+                events.append(json.loads(line))
+    return events
+
+
+def stop(procs: dict[str, subprocess.Popen]) -> None:
+    for p in procs.values():
+        if p.poll() is None:
+            p.terminate()
+    for p in procs.values():
+        p.wait(timeout=30)
+
+
+def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
+             tmp: Path) -> dict:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    sets = ["--set", f"scenario.duration={duration:g}",
+            "--set", f'network.world_listen=["{ep}"]']
+    out = tmp / f"run-{flood}-{shed}.mcap"
+    procs: dict[str, subprocess.Popen] = {}
+    files = contextlib.ExitStack()
+
+    def start(name: str, argv: list[str], **kw) -> None:
+        output = files.enter_context((tmp / f"{name}.out").open("w"))
+        procs[name] = subprocess.Popen(argv, stdout=output, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, **kw)
+
+    with files:
+        files.callback(stop, procs)  # last: once every output file is closed
+        router = ["router", FIG5, *sets, "--clock", clock] if shed else ["router"]
+        start("router", zf(*router, "--listen", ep))
+        time.sleep(1.0)
+        start("recorder", zf("record", FIG5, "--out", out, *sets))
+        for rid in IDS:
+            start(f"robot{rid}", zf("robot", FIG5, "--id", rid, "--expect-recorder", "--json",
+                                              *sets))
+        if flood:
+            start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, "paper",
+                              ",".join(map(str, IDS)), str(10 * duration)],
+                  preexec_fn=lambda: os.nice(nice))
+        start("world", zf("world", FIG5, "--clock", clock, "--expect-recorder",
+                          "--json", "--connect", ep, *sets))
+        procs["world"].wait(timeout=1200)
+        for name in ("flooder", *(f"robot{rid}" for rid in IDS), "recorder"):
+            if name in procs:
+                procs[name].wait(timeout=120)
+    texts = {name: (tmp / f"{name}.out").read_text() for name in procs}
+    world = {e["event"]: e for e in status_events(texts["world"]) if e.get("role") == "world"}
+    robots = [next((e for e in status_events(texts[f"robot{rid}"]) if e.get("event") == "end"),
+                   {}) for rid in IDS]
+    log = read_run_log(out)
+    row = {"clock": clock, "flood": flood, "shed": shed, "nice": nice,
+           "completed": world["end"]["completed"],
+           **{k: world["end"][k] for k in ("missed_periods", "commands_expected",
+                                           "skipped_ticks", "latency") if k in world["end"]},
+           "world_rejected": sum(world["end"]["rejected"].values()),
+           "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
+           "log": log}
+    row.update(tick_spacing(out))
+    if flood:
+        flooded = json.loads(texts["flooder"].strip().splitlines()[-1])
+        row["flooder"] = {"total": flooded.get("total"), "seconds": flooded.get("seconds")}
+    return row
+
+
+def genuine(raw: dict, key: str, decode) -> list[tuple[float, object]]:
+    """(log time s, message) of what decodes on `key`: the flood's forgeries left out."""
+    out = []
+    for t, data in raw.get(key, []):
+        with contextlib.suppress(MessageError):
+            out.append((t / 1e9, decode(data)))
+    return out
+
+
+def tick_spacing(path: Path) -> dict:
+    """At the recorder: the run's wall time (its start event to its end event), its
+    fastest tick (between two truths) and the closest two states of one robot (what a rate
+    cap of a lockstep router must let by); the flood's forgeries left out."""
+    raw = read_raw(path).messages
+    events = genuine(raw, "zf/paper/world/events", Event.decode)
+    start = next(t for t, e in events if e.kind == "start")
+    end = next(t for t, e in events if e.kind == "end")
+    truth = np.array([t for t, _ in genuine(raw, "zf/paper/world/truth", Truth.decode)])
+    closest = math.inf
+    for key in raw:
+        robot = keys.parse_robot_key(key)
+        if robot is not None and robot[1] == "state":
+            times = [t for t, s in genuine(raw, key, State.decode) if s.id == robot[0]]
+            if len(times) > 1:
+                closest = min(closest, float(np.diff(times).min()))
+    return {"ticks": int(truth.size) - 1, "wall_s": end - start,
+            "min_tick_s": float(np.diff(truth).min()),
+            "median_tick_s": float(np.median(np.diff(truth))), "closest_states_s": closest}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--repeat", type=int, default=1)
+    parser.add_argument("--nice", type=int, default=0, help="the flooder's niceness")
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--out", default="bench/results/flood.json")
+    args = parser.parse_args()
+    facts = machine_facts(load_at_start=os.getloadavg())
+    config = load_config(FIG5, [f"scenario.duration={args.duration:g}"])
+    with tempfile.TemporaryDirectory() as tmp:
+        batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
+        rows = []
+        for _ in range(args.repeat):
+            for flood, shed in ((False, True), (True, False), (True, True)):
+                row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp))
+                log = row.pop("log")
+                row["equals_batch"] = bool(
+                    np.asarray(log.poses).shape == np.asarray(batch.poses).shape
+                    and np.abs(np.asarray(log.poses) - np.asarray(batch.poses)).max() < 1e-6)
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+    base = np.median([r["wall_s"] for r in rows if not r["flood"]])
+    summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}":
+               float(np.median([r["wall_s"] for r in rows if (r["flood"], r["shed"]) == (f, s)])
+                     / base)
+               for f, s in ((False, True), (True, False), (True, True))}
+    result = {"machine": facts, "clock": args.clock, "duration": args.duration, "rows": rows,
+              "wall_ratio_to_clean": summary}
+    print(json.dumps(summary))
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
