@@ -110,8 +110,6 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
     log = read_run_log(out)
     row = {"clock": clock, "flood": flood, "shed": shed, "nice": nice,
            "completed": world["end"]["completed"],
-           **{k: world["end"][k] for k in ("missed_periods", "commands_expected",
-                                           "skipped_ticks", "latency") if k in world["end"]},
            "world_rejected": sum(world["end"]["rejected"].values()),
            "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
            "log": log}
@@ -138,7 +136,7 @@ def tick_spacing(path: Path) -> dict:
     raw = read_raw(path).messages
     events = genuine(raw, "zf/paper/world/events", Event.decode)
     start = next(t for t, e in events if e.kind == "start")
-    end = next(t for t, e in events if e.kind == "end")
+    end, detail = next((t, e.detail) for t, e in events if e.kind == "end")
     truth = np.array([t for t, _ in genuine(raw, "zf/paper/world/truth", Truth.decode)])
     closest = math.inf
     for key in raw:
@@ -149,7 +147,9 @@ def tick_spacing(path: Path) -> dict:
                 closest = min(closest, float(np.diff(times).min()))
     return {"ticks": int(truth.size) - 1, "wall_s": end - start,
             "min_tick_s": float(np.diff(truth).min()),
-            "median_tick_s": float(np.median(np.diff(truth))), "closest_states_s": closest}
+            "median_tick_s": float(np.median(np.diff(truth))), "closest_states_s": closest,
+            **{k: detail[k] for k in ("missed_periods", "commands_expected", "skipped_ticks",
+                                      "latency") if k in detail}}
 
 
 def main() -> None:
@@ -169,18 +169,17 @@ def main() -> None:
             for flood, shed in ((False, True), (True, False), (True, True)):
                 row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp))
                 log = row.pop("log")
-                row["equals_batch"] = bool(
+                row["equals_batch"] = None if args.clock == "realtime" else bool(
                     np.asarray(log.poses).shape == np.asarray(batch.poses).shape
                     and np.abs(np.asarray(log.poses) - np.asarray(batch.poses)).max() < 1e-6)
                 print(json.dumps(row), flush=True)
                 rows.append(row)
-    base = np.median([r["wall_s"] for r in rows if not r["flood"]])
+    measure = "missed_periods" if args.clock == "realtime" else "wall_s"
     summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}":
-               float(np.median([r["wall_s"] for r in rows if (r["flood"], r["shed"]) == (f, s)])
-                     / base)
+               float(np.median([r[measure] for r in rows if (r["flood"], r["shed"]) == (f, s)]))
                for f, s in ((False, True), (True, False), (True, True))}
     result = {"machine": facts, "clock": args.clock, "duration": args.duration, "rows": rows,
-              "wall_ratio_to_clean": summary}
+              f"median_{measure}": summary}
     print(json.dumps(summary))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
 
