@@ -86,7 +86,7 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
 
     with files:
         files.callback(stop, procs)  # last: once every output file is closed
-        router = ["router", FIG5, *sets, "--clock", clock] if shed else ["router"]
+        router = ["router", FIG5, *sets] if shed else ["router"]
         start("router", zf(*router, "--listen", ep))
         time.sleep(1.0)
         start("recorder", zf("record", FIG5, "--out", out, *sets))

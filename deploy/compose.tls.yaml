@@ -14,7 +14,7 @@ x-tls-ca: &ca ./tls/fleet/ca.crt:/etc/zformation/tls/ca.crt:ro
 services:
   router:
     # The fleet's config: the router sheds floods on its keys (zformation router-config)
-    command: ["router", "/configs/paper_fig5.toml", "--clock", "realtime",
+    command: ["router", "/configs/paper_fig5.toml",
               "--zenoh-config", "/etc/zformation/zenoh/router-tls.json5"]
     volumes:
       - ../configs:/configs:ro

@@ -15,14 +15,7 @@ import zenoh
 from tests.fleet import FLEET, endpoint, wait_listening, zf
 from zformation.config import load_config
 from zformation.net import keys
-from zformation.net.shedding import (
-    LOCKSTEP_RATE,
-    RATE_MARGIN,
-    SIZE_FLOOR,
-    interceptors,
-    rate_cap,
-    size_limits,
-)
+from zformation.net.shedding import SIZE_FLOOR, interceptors, size_limits
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG5 = ROOT / "configs" / "paper_fig5.toml"
@@ -55,13 +48,15 @@ def test_size_limits_grow_with_the_map_the_fleet_and_a_scan(tmp_path):
     assert scan["state"] > size_limits(load_config(ros2))["state"]
 
 
-def test_rate_caps_allow_the_fastest_run_of_each_clock():
-    assert rate_cap(CONFIG, "lockstep") == LOCKSTEP_RATE
-    assert rate_cap(CONFIG, "realtime") == RATE_MARGIN * CONFIG.control.rate
-    rules = interceptors(CONFIG, "realtime")["downsampling"][0]["rules"]
-    # one rule a key: Zenoh's downsampler keeps one clock a rule
-    assert len({r["key_expr"] for r in rules}) == len(rules) == 4 * len(CONFIG.ids) + 1
-    assert {r["freq"] for r in rules} == {RATE_MARGIN * CONFIG.control.rate}
+def test_no_rate_cap_and_every_topic_a_size_and_a_priority():
+    """Zenoh's downsampler would drop a link's queued messages, read in one batch: none."""
+    rules = interceptors(CONFIG)
+    assert "downsampling" not in rules
+    sized = {k for item in rules["low_pass_filter"] for k in item["key_exprs"]}
+    assert f"zf/{FLEET}/**" in sized and f"zf/{FLEET}/robot/*/state/**" in sized
+    prioritised = [k for item in rules["qos"]["network"] if item["messages"] == ["put"]
+                   for k in item["key_exprs"]]
+    assert len(prioritised) == len(set(prioritised)) == len(keys.TOPICS)
 
 
 def test_router_config_is_the_deployed_router_file(zformation_main, monkeypatch):
@@ -115,9 +110,9 @@ def client(port: int) -> zenoh.Config:
 
 @pytest.fixture
 def router(processes, free_port):
-    """`zformation router paper_fig5.toml --clock realtime`, listening on loopback."""
-    proc = processes.start(zf("router", FIG5, "--clock", "realtime", "--listen",
-                              endpoint(free_port), "--json"), "router")
+    """`zformation router paper_fig5.toml`, listening on loopback."""
+    proc = processes.start(zf("router", FIG5, "--listen", endpoint(free_port), "--json"),
+                           "router")
     wait_listening(free_port, STARTUP)
     event = proc.wait_event("router", "listening", STARTUP)
     assert event["shedding"] is True
@@ -143,28 +138,20 @@ def test_the_router_drops_what_is_larger_than_its_topic_allows(router):
     listener.close()
 
 
-def test_the_router_caps_a_key_at_its_rate_and_passes_the_legitimate_one(router):
+def test_the_router_passes_a_burst_of_legitimate_messages_whole(router):
+    """What a node queued while its link was busy leaves in one batch: all of it arrives
+    (the downsampler tried first dropped all but one of such a burst)."""
     listener = Listener(router)
-    cap = RATE_MARGIN * CONFIG.control.rate
-    with zenoh.open(client(router)) as flooder:
+    with zenoh.open(client(router)) as node:
         time.sleep(0.5)
-        cmd = f"zf/{FLEET}/robot/2/cmd"
-        pub = flooder.declare_publisher(cmd, congestion_control=zenoh.CongestionControl.BLOCK)
-        started = time.monotonic()
-        for _ in range(5000):
-            pub.put(b"c")
-        elapsed = time.monotonic() - started
-        legit = f"zf/{FLEET}/robot/2/sense"  # 10 at the control rate: all of them pass
-        for _ in range(10):
-            flooder.put(legit, b"s")
-            time.sleep(1.0 / CONFIG.control.rate)
-        flooder.put(f"zf/{FLEET}/world/events", b"marker")
+        truth = f"zf/{FLEET}/world/truth"
+        pub = node.declare_publisher(truth, congestion_control=zenoh.CongestionControl.BLOCK)
+        for _ in range(500):
+            pub.put(b"t" * 200)
+        node.put(f"zf/{FLEET}/world/events", b"marker")
         listener.wait_for(f"zf/{FLEET}/world/events")
         pub.undeclare()
-    passed = len(listener.of(cmd))
-    # one through each 1/cap s at most (the router's clock runs beside ours: one more)
-    assert 1 <= passed <= elapsed * cap + 2, (passed, elapsed)
-    assert len(listener.of(legit)) == 10
+    assert len(listener.of(truth)) == 500
     listener.close()
 
 

@@ -156,25 +156,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario TOML file: shed floods on its fleet's keys (router-config)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a config value (TOML syntax)")
-    _clock_arg(p)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
     p.add_argument("--json", action="store_true", help=JSON_HELP)
 
     p = sub.add_parser("router-config", help="print the Zenoh router config of a fleet: "
                                              "its listen endpoints and what it sheds "
-                                             "(size and rate caps, priorities)")
+                                             "(size caps, priorities)")
     _config_args(p)
-    _clock_arg(p)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (default: the config's network.world_listen)")
     return parser
-
-
-def _clock_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                   help="the runs it carries: the rate caps allow the fastest of them "
-                        "(lockstep, the default, runs ticks as fast as the fleet computes)")
 
 
 def default_run_path(name: str) -> Path:
@@ -521,9 +513,9 @@ def cmd_router_config(args: argparse.Namespace) -> int:
 
     config = load_config(args.config, args.overrides)
     command = " ".join(["zformation router-config", args.config,
-                        *(f"--set {o}" for o in args.overrides), "--clock", args.clock,
+                        *(f"--set {o}" for o in args.overrides),
                         *(f"--listen {e}" for e in args.listen)])
-    print(router_config(config, args.clock, tuple(args.listen), command), end="")
+    print(router_config(config, tuple(args.listen), command), end="")
     return 0
 
 
@@ -536,7 +528,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
     shedding = None
     if args.config is not None:
-        shedding = interceptors(load_config(args.config, args.overrides), args.clock)
+        shedding = interceptors(load_config(args.config, args.overrides))
     elif args.overrides:
         raise ConfigError("--set", "needs a scenario config file")
     stop = stop_event()

@@ -1,22 +1,22 @@
 """What a fleet's router sheds: Zenoh's own interceptors, derived from a Config (issue 20).
 
 A flood (a broken robot, a misconfigured laptop, an account that passes the ACL) should
-cost the rest of the fleet nothing but CPU. The router gets three kinds of rule, on what
+cost the rest of the fleet nothing but CPU. The router gets two kinds of rule, on what
 its clients send it (ingress):
 
 * ``low_pass_filter``: no put on a fleet key larger than SIZE_MARGIN times the largest
   legitimate message of its topic (never under SIZE_FLOOR), the sizes computed from the
-  config (its obstacles, its fleet size, its plan);
-* ``downsampling``: no per-robot key (state, cmd, sense, links) nor the truth carries more
-  than a cap: RATE_MARGIN times the control rate in real time, LOCKSTEP_RATE in lockstep
-  (whose ticks run as fast as the fleet computes). Zenoh's downsampler lets a message
-  through when 1/cap has passed since the last one on its rule, so every key has a rule of
-  its own;
+  config (its obstacles, its fleet size, its plan), and none on any other fleet key larger
+  than the largest of those;
 * ``qos/network``: the priorities of ``keys.PRIORITIES`` (the control loop before the
   logs), so that a client cannot lift its traffic above the fleet's control.
 
-Events, impairs, the obstacles, the plan and the run's start are never downsampled: they
-come in bursts (the joins before the start, collisions) or once.
+No rate cap: Zenoh's ``downsampling`` lets a put through only when 1/cap has passed since
+the last one on its rule, timed as the router reads them, and a node's link delivers what
+it queued meanwhile in one batch, microseconds apart. Tried at 10 kHz on the truth of a
+lockstep run, it dropped ticks 300, 387 and 393 of 400 (the world's low-priority truths
+wait behind its senses, then leave together): it sheds legitimate messages at their
+legitimate rate, which a cap must never do.
 """
 
 from __future__ import annotations
@@ -29,16 +29,10 @@ from zformation.net import keys
 from zformation.net.messages import Sense, State, Truth, encode_obstacles
 from zformation.net.plan_message import first_plan
 
-LOCKSTEP_RATE = 10_000.0  # Hz: a per-robot key's cap in lockstep (bench/bench_flood.py: its
-# fastest tick took 1.1 ms, two states of a robot came 0.57 ms apart at the recorder)
-RATE_MARGIN = 50.0  # real time: a per-robot key may carry this many times the control rate
 SIZE_MARGIN = 2.0  # a put may be this many times the largest legitimate one of its topic ...
 SIZE_FLOOR = 16 * 1024  # ... and never less than this, bytes
 SCAN_OBSTACLES = 360  # what a robot's LaserScan (one obstacle a beam, at most) adds
 OVERHEAD = 1024  # bytes on top of every estimate: keys of the map, a long fleet name
-
-RATE_LIMITED = ("state", "cmd", "sense", "links")  # per robot; and the world's truth
-
 
 def largest_messages(config: Config) -> dict[str, int]:
     """The largest legitimate payload of each topic of TOPICS, in bytes (an estimate from
@@ -67,21 +61,16 @@ def size_limits(config: Config) -> dict[str, int]:
             for leaf, size in largest_messages(config).items()}
 
 
-def rate_cap(config: Config, clock: str) -> float:
-    """Hz: what one per-robot key (or the truth) may carry in a run of `clock`."""
-    return LOCKSTEP_RATE if clock == "lockstep" else RATE_MARGIN * config.control.rate
-
-
-def topic_key(fleet: str, leaf: str, robot: int | str = "*") -> str:
-    """The key expression of a topic of TOPICS (robot "*": every robot's)."""
+def topic_key(fleet: str, leaf: str) -> str:
+    """The key expression of a topic of TOPICS (every robot's, for a robot's topic)."""
     where = keys.TOPICS[leaf][0]
     if where == "robot":
-        key = keys.robot_key(fleet, robot, leaf)
+        key = keys.robot_key(fleet, "*", leaf)
         return key + "/**" if leaf == "state" else key
     return f"zf/{fleet}/{where}/{leaf}"
 
 
-def interceptors(config: Config, clock: str) -> dict[str, object]:
+def interceptors(config: Config) -> dict[str, object]:
     """The router's shedding rules: Zenoh config keys (top level) → their values."""
     fleet = config.scenario.name
     by_limit: dict[int, list[str]] = {}
@@ -91,12 +80,6 @@ def interceptors(config: Config, clock: str) -> dict[str, object]:
     low_pass = [{"id": f"size-{limit}", "flows": ["ingress"], "messages": ["put"],
                  "key_exprs": key_exprs, "size_limit": limit}
                 for limit, key_exprs in sorted(by_limit.items())]
-    cap = rate_cap(config, clock)
-    rules = [{"key_expr": topic_key(fleet, leaf, rid), "freq": cap}
-             for rid in config.ids for leaf in RATE_LIMITED]
-    rules.append({"key_expr": topic_key(fleet, "truth"), "freq": cap})
-    downsampling = [{"id": "rates", "flows": ["ingress"], "messages": ["put"],
-                     "rules": rules}]
     by_priority: dict[str, list[str]] = {}
     for leaf in sorted(keys.TOPICS):
         by_priority.setdefault(keys.PRIORITIES[leaf], []).append(topic_key(fleet, leaf))
@@ -106,21 +89,20 @@ def interceptors(config: Config, clock: str) -> dict[str, object]:
     qos.append({"id": "priority-sync", "flows": ["ingress"], "messages": ["query"],
                 "key_exprs": [keys.sync_key(fleet)],
                 "overwrite": {"priority": keys.SYNC_PRIORITY}})
-    return {"low_pass_filter": low_pass, "downsampling": downsampling,
-            "qos": {"network": qos}}
+    return {"low_pass_filter": low_pass, "qos": {"network": qos}}
 
 
-def router_config(config: Config, clock: str, listen: tuple[str, ...], command: str) -> str:
+def router_config(config: Config, listen: tuple[str, ...], command: str) -> str:
     """The Zenoh config file (JSON5) of the fleet's router: `listen` (default the config's
     network.world_listen), no multicast scouting, and the shedding rules."""
     body: dict[str, object] = {
         "mode": "router",
         "listen": {"endpoints": list(listen or config.network.world_listen)},
         "scouting": {"multicast": {"enabled": False}},
-        **interceptors(config, clock),
+        **interceptors(config),
     }
-    return (f"// Zenoh router of fleet '{config.scenario.name}' ({len(config.ids)} robots, "
-            f"{clock} runs): it sheds floods (zformation/net/shedding.py).\n"
+    return (f"// Zenoh router of fleet '{config.scenario.name}' ({len(config.ids)} robots): "
+            f"it sheds floods (zformation/net/shedding.py).\n"
             f"// GENERATED by: {command}\n"
             f"// Do not edit by hand; zformation router CONFIG applies the same rules.\n"
             + json.dumps(body, indent=2) + "\n")

@@ -121,8 +121,8 @@ class Launcher:
         endpoint = (self.options.listen or self.config.network.world_listen)[0]
         world_args = ["world", "--clock", self.clock, "--expect-recorder"]
         if self.routed():
-            self.spawn("router", ["router", *self.config_args, "--clock", self.clock,
-                                  "--listen", endpoint], config=False)
+            self.spawn("router", ["router", *self.config_args, "--listen", endpoint],
+                       config=False)
             if not _endpoint_ready(endpoint, 15.0):
                 say("launch", f"the router does not listen on {endpoint}")
                 return 1
