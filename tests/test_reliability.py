@@ -768,13 +768,13 @@ def main():
                 publishers[key].put(payload)
                 sent[key][cat] = sent[key].get(cat, 0) + 1
             rounds = n + 1
-        seconds, last_tick = time.monotonic() - started, seen["tick"]
+        seconds, last_tick, ended_before = time.monotonic() - started, seen["tick"], seen["end"]
         # The fence every node uses before leaving: the recorder answers from its own loop
         # once it has handled all this session put before the query.
         synced = any(r.ok is not None
                      for r in session.get(f"zf/{FLEET}/recorder/sync", timeout=120))
         print(json.dumps({"sent": sent, "rounds": rounds, "first_tick": first_tick,
-                          "last_tick": last_tick, "ended_before": seen["end"],
+                          "last_tick": last_tick, "ended_before": ended_before,
                           "seconds": seconds, "synced": synced,
                           "synced_tick": seen["tick"]}), flush=True)
         wait(lambda: seen["end"], 300)
@@ -927,7 +927,7 @@ def test_fuzzed_processes_report_what_they_rejected_and_why(fuzz_run):
     the flood still had in flight to them when their run ended is never theirs to count, so
     their counts are bounded by what was sent, and the share they counted is reported."""
     sent, synced = fuzz_run.sent, fuzz_run.summary["synced"]
-    assert synced, "the recorder did not answer the fuzzer's sync query"
+    assert synced, ("the recorder did not answer the fuzzer's sync query", fuzz_run.summary)
     impair, events = f"zf/{FLEET}/control/impair", f"zf/{FLEET}/world/events"
     # The world refuses every command and impair the fuzzer sent that reached it (also
     # after its last tick: WorldCore's tail); a few genuine commands for a tick just passed

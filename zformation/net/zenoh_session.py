@@ -120,17 +120,28 @@ class Requests:
     def __init__(self, queryable: zenoh.Queryable):
         self.queryable = queryable
 
-    def acknowledge(self, payload: bytes = b"") -> int:
-        """Answer every query waiting with `payload` (empty: a mere acknowledgement);
-        returns how many there were."""
-        n = 0
+    def pending(self) -> list[zenoh.Query]:
+        """The queries waiting now, to `answer` later (a fence: what came before them on
+        their links came before them to this session)."""
+        out = []
         query = self.queryable.try_recv()
         while query is not None:
+            out.append(query)
+            query = self.queryable.try_recv()
+        return out
+
+    @staticmethod
+    def answer(queries: list[zenoh.Query], payload: bytes = b"") -> None:
+        """Reply `payload` (empty: a mere acknowledgement) to each of `queries`."""
+        for query in queries:
             with query:  # leaving it sends the final reply
                 query.reply(query.key_expr, payload)
-            n += 1
-            query = self.queryable.try_recv()
-        return n
+
+    def acknowledge(self, payload: bytes = b"") -> int:
+        """Answer every query waiting with `payload`; returns how many there were."""
+        queries = self.pending()
+        self.answer(queries, payload)
+        return len(queries)
 
 
 class Bus:

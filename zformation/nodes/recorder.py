@@ -84,6 +84,7 @@ class RecorderNode:
             end: Deadline | None = None
             while not self.stop.is_set() and (end is None or (self.others
                                                                 and not end.passed())):
+                fenced = syncs.pending()  # all that came before these is in the feed now
                 batch = feed.drain()
                 for key, payload in batch:
                     self._take(log, key, payload)
@@ -94,7 +95,7 @@ class RecorderNode:
                     for key, payload in ros2:
                         self._take_ros2(log, key, payload)
                     batch += ros2
-                syncs.acknowledge()  # what came before a node's query is in
+                syncs.answer(fenced)  # what came before a node's query is in
                 item = self.inbox.get(0.0 if batch else IDLE_WAIT)
                 while item is not None:  # liveliness: who is still up
                     if item.key != keys.alive_key(self.fleet, "recorder"):
@@ -103,10 +104,12 @@ class RecorderNode:
                 if flush.passed():
                     log.flush()
                     flush = Deadline(FLUSH_EVERY)
+            fenced = syncs.pending()  # the last queries, answered once the rest is in
             for key, payload in feed.drain():  # what came with the last tokens' going
                 self._take(log, key, payload)
             for key, payload in (sample for ros2_feed in tapped for sample in ros2_feed.drain()):
                 self._take_ros2(log, key, payload)
+            syncs.answer(fenced)
             counts = {"received": str(self.received), "written": str(log.written),
                       "viewer": str(log.derived)}
             if self.ros2 is not None:
