@@ -31,9 +31,9 @@ from pathlib import Path
 from machine import machine_facts
 
 from zformation.config import parse_config
+from zformation.cores.robot_core import RobotCore
 from zformation.net import cells
 from zformation.net.messages import Event, Sense, State
-from zformation.nodes.robot_core import RobotCore
 
 PERIOD = 0.05  # s: one control period at 20 Hz
 FLEET = """

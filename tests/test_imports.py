@@ -26,10 +26,12 @@ LAYERS = {  # package (or top-level module) under zformation -> layer, as the RE
     "runlog": 5,  # the MCAP run log
     "analysis": 6, "ros2": 6,  # metrics and plots of a run log; ROS 2 over rmw_zenoh
     "viz": 7,  # the viewer channels (they plot what the metrics judge)
-    "sim": 8,  # the batch simulation, its world, collisions, lidar, sweeps
-    "nodes": 9,  # the processes: world, robot, recorder, view, launch
-    "cli": 10,  # the command line
-    "__main__": 11,  # python -m zformation
+    "physics": 8,  # the simulated world: truth, physics, sensing, collisions, lidar
+    "cores": 9,  # the world and the robot as pure state machines
+    "sim": 10,  # the batch simulation (the cores on a memory bus, or vectorised), sweeps
+    "nodes": 11,  # the processes: the cores' Zenoh shells, recorder, view, launch
+    "cli": 12,  # the command line
+    "__main__": 13,  # python -m zformation
 }
 LAZY_IMPORTS_ALLOWED = {"zformation.cli"}
 # The one named place of a lazy import of an optional heavy dependency: the planner loads
@@ -202,7 +204,7 @@ def test_the_cores_and_the_batch_path_load_no_zenoh():
     import subprocess
     import sys
 
-    code = ("import sys, zformation.nodes.world_core, zformation.nodes.robot_core, "
+    code = ("import sys, zformation.cores.world_core, zformation.cores.robot_core, "
             "zformation.sim.batch; print(sorted(m for m in sys.modules if 'zenoh' in m))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout

@@ -25,8 +25,8 @@ from zformation.control.laws import (
 )
 from zformation.control.pairs import close_pairs, neighbour_edges
 from zformation.control.sigma import sigma_norm_of_distance
+from zformation.physics.world import World
 from zformation.sim.batch import _Fleet
-from zformation.sim.world import World
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SETTINGS = settings(max_examples=30, deadline=None)

@@ -1,4 +1,4 @@
-"""The simulated laser scanner (zformation.sim.lidar) against analytic ranges."""
+"""The simulated laser scanner (zformation.physics.lidar) against analytic ranges."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from zformation.control.geometry import Circle, ObstacleSet, Polygon, Segment
-from zformation.sim.lidar import LidarSpec, scan_ranges
+from zformation.physics.lidar import LidarSpec, scan_ranges
 
 SETTINGS = settings(max_examples=40, deadline=None)
 SPEC = LidarSpec(range_max=10.0)

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from zformation.control.geometry import Circle, ObstacleSet, Polygon, Segment
 from zformation.control.perception import obstacles_from_scan
-from zformation.sim.lidar import LidarSpec, scan_ranges
+from zformation.physics.lidar import LidarSpec, scan_ranges
 
 SETTINGS = settings(max_examples=40, deadline=None)
 SPEC = LidarSpec(range_max=10.0)

@@ -13,9 +13,7 @@ from hypothesis import strategies as st
 
 from zformation.agent.robot import NeighbourView, RobotController
 from zformation.config import load_config
-from zformation.net import cells, keys
-from zformation.net.messages import Command, Event, Impair, LinkReport, Sense, State
-from zformation.nodes.robot_core import (
+from zformation.cores.robot_core import (
     RESEND_AFTER,
     RESEND_MAX,
     Ask,
@@ -26,6 +24,8 @@ from zformation.nodes.robot_core import (
     RobotCore,
     Tick,
 )
+from zformation.net import cells, keys
+from zformation.net.messages import Command, Event, Impair, LinkReport, Sense, State
 
 CONFIG = load_config(FIG5)
 SIDE = CONFIG.runtime.cell_side(CONFIG.control.interaction_range)

@@ -13,11 +13,9 @@ import pytest
 from fleet import FIG5, FLEET, IDS, FakeClock
 
 from zformation.config import load_config
-from zformation.net import cells, keys
-from zformation.net.messages import Command, Event, Impair, Sense, Truth, decode_obstacles
-from zformation.nodes import world_core
-from zformation.nodes.robot_core import RobotCore
-from zformation.nodes.world_core import (
+from zformation.cores import world_core
+from zformation.cores.robot_core import RobotCore
+from zformation.cores.world_core import (
     RESEND_AFTER,
     RESEND_MAX,
     SHARING_WINDOW,
@@ -27,6 +25,8 @@ from zformation.nodes.world_core import (
     WorldCore,
     sense_phases,
 )
+from zformation.net import cells, keys
+from zformation.net.messages import Command, Event, Impair, Sense, Truth, decode_obstacles
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
 

@@ -28,12 +28,12 @@ from pathlib import Path
 from typing import Protocol
 
 from zformation.config import Config
+from zformation.cores.core_kit import Rejections
 from zformation.net import keys
 from zformation.net.messages import Event, MessageError
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, say
-from zformation.nodes.core_kit import Rejections
 from zformation.runlog import RunLogWriter
 from zformation.viz.viewer import Viewer, write_log
 

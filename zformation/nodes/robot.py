@@ -15,12 +15,12 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 from zformation.config import Config
+from zformation.cores.robot_core import Out, RobotCore
 from zformation.net import keys
 from zformation.net.cells import Cell
 from zformation.net.zenoh_session import Bus, Pending
 from zformation.nodes import status
 from zformation.nodes.common import Inbox, Item, say, sync_with_recorder
-from zformation.nodes.robot_core import Out, RobotCore
 
 RING_PER_ROBOT = 4  # real time over perfect links: states kept per fleet member and cell
 MAX_WAIT = 0.25  # s: the longest the node sleeps (it checks its stop event then)

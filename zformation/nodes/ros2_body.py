@@ -30,12 +30,12 @@ import numpy as np
 from zformation.config import Config
 from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.perception import obstacles_from_scan
+from zformation.cores.robot_core import Out
 from zformation.net import keys
 from zformation.net.messages import MessageError, RunStart, Sense
 from zformation.net.zenoh_session import Pending
 from zformation.nodes.common import Item, say
 from zformation.nodes.robot import RobotNode
-from zformation.nodes.robot_core import Out
 from zformation.ros2 import msgs, rmw
 from zformation.ros2.frames import OdomFrame
 from zformation.ros2.graph import Graph

@@ -1,6 +1,6 @@
 """`zformation world` of a fleet with ROS 2 bodies: a Gazebo stand-in over rmw_zenoh.
 
-The same world simulation as the world process (``zformation.sim.world``: the unicycles of
+The same world simulation as the world process (``zformation.physics.world``: the unicycles of
 eq. 15, collisions), exposed as ROS 2 robots are: per robot, odometry
 (nav_msgs/Odometry) at world.rate, in the odom frame (from zero at the start, frame "odom")
 or in the shared frame ("map"); a LaserScan of 360 beams at 10 Hz when the body has a
@@ -21,19 +21,19 @@ from collections.abc import Callable
 import numpy as np
 
 from zformation.config import Config
+from zformation.cores.core_kit import Rejections
 from zformation.net import keys
 from zformation.net.messages import Event, MessageError, Truth, encode_obstacles
 from zformation.net.plan_message import first_plan
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Deadline, Inbox, Item, say, sync_with_recorder
-from zformation.nodes.core_kit import Rejections
 from zformation.nodes.run_authority import RunAuthority
+from zformation.physics.collisions import CollisionMonitor
+from zformation.physics.lidar import LidarSpec, scan_ranges
+from zformation.physics.world import World
 from zformation.ros2 import msgs, rmw
 from zformation.ros2.graph import Graph, Writer
-from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.lidar import LidarSpec, scan_ranges
-from zformation.sim.world import World
 
 CMD_VEL_TIMEOUT = 0.5  # s without a command before a robot is stopped (diff_drive_controller)
 SCAN_RATE = 10.0  # Hz

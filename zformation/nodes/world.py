@@ -1,7 +1,7 @@
 """`zformation world`: owns the truth, senses for each robot, applies commands (ZOH).
 
 A thin Zenoh shell around ``WorldCore`` (the world's whole behaviour, pure: lockstep and
-real time, ``zformation.nodes.world_core``): each subscription hands its messages to the
+real time, ``zformation.cores.world_core``): each subscription hands its messages to the
 core on the node's thread, the core's timer runs when it is due, and what the core returns
 is published in its order. While the core listens to the states (lockstep, before it
 leaves a silent member out), the shell subscribes to every state.
@@ -14,12 +14,12 @@ import time
 from typing import Any
 
 from zformation.config import Config
+from zformation.cores.core_kit import Clock
+from zformation.cores.world_core import Put, WorldCore
 from zformation.net import keys
 from zformation.net.zenoh_session import Bus
 from zformation.nodes import status
 from zformation.nodes.common import Inbox, Item, say, sync_with_recorder
-from zformation.nodes.core_kit import Clock
-from zformation.nodes.world_core import Put, WorldCore
 
 END_GRACE = 0.3  # s between the "end" event and closing the session
 MAX_WAIT = 0.25  # s: the longest the node sleeps (it checks its stop event then)

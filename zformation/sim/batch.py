@@ -26,9 +26,9 @@ from zformation.net.cells import Cell, hears, pose_cell
 from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
 from zformation.net.plan_message import PlanMessage
 from zformation.net.receiver import Receiver, report_due
+from zformation.physics.collisions import CollisionMonitor
+from zformation.physics.world import Reading, World
 from zformation.runlog import RunLogWriter
-from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import Reading, World
 from zformation.viz.viewer import Viewer, write_log
 
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)

@@ -24,11 +24,11 @@ import numpy as np
 
 from zformation.agent.robot import RobotController
 from zformation.config import Config
+from zformation.cores.core_kit import Clock, Rejections
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
 from zformation.net.receiver import Receiver, report_due
-from zformation.nodes.core_kit import Clock, Rejections
 
 M = TypeVar("M")
 RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our state ...

@@ -28,6 +28,7 @@ import numpy as np
 
 from zformation.config import Config
 from zformation.config.links import LinkParams, apply_change
+from zformation.cores.core_kit import Clock, Rejections
 from zformation.errors import ConfigError
 from zformation.net import keys
 from zformation.net.cells import pose_cell, window
@@ -41,9 +42,8 @@ from zformation.net.messages import (
     encode_obstacles,
 )
 from zformation.net.plan_message import first_plan
-from zformation.nodes.core_kit import Clock, Rejections
-from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import Reading, World
+from zformation.physics.collisions import CollisionMonitor
+from zformation.physics.world import Reading, World
 
 RESEND_AFTER = 0.25  # s without a command in lockstep before the senses go again ...
 RESEND_MAX = 4.0  # ... and the wait doubles up to this within a tick

@@ -1,0 +1,1 @@
+"""The simulated world: the truth, its physics and sensing, collisions, the laser scanner."""
