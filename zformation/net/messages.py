@@ -13,7 +13,7 @@ from typing import Any, cast
 
 import msgpack
 
-from zformation.control.geometry import Obstacle, obstacle_from_dict
+from zformation.control.geometry import Circle, Obstacle, Segment, obstacle_from_dict
 
 VERSION = 1
 MAX_OBSTACLES = 1024
@@ -113,6 +113,79 @@ def _obstacles(obj: dict) -> tuple[Obstacle, ...]:
     return tuple(decode_obstacle(o) for o in items)
 
 
+# -- fast paths: a message as the project's senders write it (floats where floats go,
+# circles and segments), checked in a few operations and built as the full validation
+# would; None sends anything else through that validation, which says why it is rejected
+# or accepts it all the same.
+def _finite_floats(values: tuple[Any, ...]) -> bool:
+    return set(map(type, values)) == {float} and math.isfinite(sum(values))
+
+
+def _naturals(values: list[Any]) -> bool:
+    return not values or (set(map(type, values)) == {int} and min(values) >= 0)
+
+
+def _plain_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
+    if type(items) is not list or len(items) > MAX_OBSTACLES:
+        return None
+    out: list[Obstacle] = []
+    for d in items:
+        kind = d.get("type") if type(d) is dict else None
+        if kind == "circle":
+            center, radius = d.get("center"), d.get("radius")
+            if (type(center) is not list or len(center) != 2
+                    or not _finite_floats((*center, radius)) or radius <= 0.0):
+                return None
+            out.append(Circle((center[0], center[1]), radius))
+        elif kind == "segment":
+            start, end = d.get("start"), d.get("end")
+            if (type(start) is not list or type(end) is not list or len(start) != 2
+                    or len(end) != 2 or not _finite_floats((*start, *end))):
+                return None
+            out.append(Segment((start[0], start[1]), (end[0], end[1])))
+        else:
+            return None
+    return tuple(out)
+
+
+def _plain_sense(o: dict) -> Sense | None:
+    rid, tick, t, pose = o.get("id"), o.get("tick"), o.get("t"), o.get("pose")
+    clock, members = o.get("clock"), o.get("members")
+    if (type(rid) is not int or type(tick) is not int or rid < 0 or tick < 0
+            or type(pose) is not list or len(pose) != 3 or not _finite_floats((t, *pose))
+            or clock not in ("lockstep", "realtime") or type(members) is not list
+            or len(members) > MAX_ROBOTS or not _naturals(members)):
+        return None
+    obstacles = _plain_obstacles(o.get("obstacles"))
+    if obstacles is None:
+        return None
+    return Sense(rid, tick, cast(float, t), (pose[0], pose[1], pose[2]), obstacles, clock,
+                 tuple(members))
+
+
+def _plain_state(o: dict) -> State | None:
+    pose, velocity = o.get("pose"), o.get("velocity")
+    rid, tick, seq, t, stamp = o.get("id"), o.get("tick"), o.get("seq"), o.get("t"), o.get("stamp")
+    if (type(pose) is not list or len(pose) != 3 or type(velocity) is not list
+            or len(velocity) != 2 or type(rid) is not int or type(tick) is not int
+            or type(seq) is not int or rid < 0 or tick < 0 or seq < 0
+            or not _finite_floats((t, stamp, *pose, *velocity))):
+        return None
+    obstacles = _plain_obstacles(o.get("obstacles"))
+    if obstacles is None:
+        return None
+    return State(rid, tick, cast(float, t), seq, (pose[0], pose[1], pose[2]), obstacles,
+                 (velocity[0], velocity[1]), cast(float, stamp))
+
+
+def _plain_command(o: dict) -> Command | None:
+    rid, tick, t, cmd = o.get("id"), o.get("tick"), o.get("t"), o.get("cmd")
+    if (type(rid) is not int or type(tick) is not int or rid < 0 or tick < 0
+            or type(cmd) is not list or len(cmd) != 2 or not _finite_floats((t, *cmd))):
+        return None
+    return Command(rid, tick, cast(float, t), (cmd[0], cmd[1]))
+
+
 @dataclass(frozen=True)
 class Sense:
     """World → robot i, once per control tick: its estimated pose and detected obstacles."""
@@ -133,6 +206,9 @@ class Sense:
     @classmethod
     def decode(cls, data: bytes) -> Sense:
         o = unpack(data)
+        fast = _plain_sense(o)
+        if fast is not None:
+            return fast
         clock, members = o.get("clock"), o.get("members")
         if clock not in ("lockstep", "realtime"):
             raise MessageError("bad_field", "clock")
@@ -190,24 +266,6 @@ class State:
                    _vec2(o.get("velocity"), "velocity"), _number(o, "stamp"))
 
 
-def _plain_state(o: dict) -> State | None:
-    """A state as every robot sends it (floats where floats go, no obstacle), checked in a
-    few operations; None sends anything else through the full validation, which says why
-    it is rejected or accepts it all the same."""
-    pose, velocity = o.get("pose"), o.get("velocity")
-    rid, tick, seq, t, stamp = o.get("id"), o.get("tick"), o.get("seq"), o.get("t"), o.get("stamp")
-    if (type(pose) is not list or len(pose) != 3 or type(velocity) is not list
-            or len(velocity) != 2 or o.get("obstacles") != []
-            or type(rid) is not int or type(tick) is not int or type(seq) is not int
-            or rid < 0 or tick < 0 or seq < 0):
-        return None
-    floats = (t, stamp, *pose, *velocity)
-    if not all(type(x) is float and math.isfinite(x) for x in floats):
-        return None
-    return State(rid, tick, cast(float, t), seq, (pose[0], pose[1], pose[2]), (),
-                 (velocity[0], velocity[1]), cast(float, stamp))
-
-
 @dataclass(frozen=True)
 class Command:
     """Robot i → world: unicycle inputs (v [m/s], ω [rad/s]) for a control tick."""
@@ -224,6 +282,9 @@ class Command:
     @classmethod
     def decode(cls, data: bytes) -> Command:
         o = unpack(data)
+        fast = _plain_command(o)
+        if fast is not None:
+            return fast
         return cls(_integer(o, "id"), _integer(o, "tick"), _number(o, "t"),
                    _vec2(o.get("cmd"), "cmd"))
 

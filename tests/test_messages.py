@@ -1,0 +1,125 @@
+"""The wire messages' fast decoding paths accept what the full validation accepts, and
+build the same message; anything else goes through that validation."""
+
+from __future__ import annotations
+
+import zlib
+from unittest import mock
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from zformation.control.geometry import Circle, Segment
+from zformation.net import messages
+from zformation.net.messages import CRC_TAIL, Command, MessageError, Sense, State, pack, unpack
+
+NEAR = [0.0, -1.0, 1, -1, True, None, "x", float("nan"), float("inf"), 1e308]
+JUNK = st.one_of(st.sampled_from(NEAR), st.floats(),
+                 st.lists(st.one_of(st.sampled_from(NEAR), st.integers(-2, 3), st.floats(-5, 5)),
+                          max_size=4))
+XY = st.lists(st.floats(-10.0, 10.0), min_size=2, max_size=2)
+OBSTACLE = st.one_of(
+    st.fixed_dictionaries({"type": st.just("circle"), "center": XY,
+                           "radius": st.floats(0.1, 2.0)}),
+    st.fixed_dictionaries({"type": st.just("segment"), "start": XY, "end": XY}),
+    st.fixed_dictionaries({"type": st.just("polygon"),
+                           "vertices": st.lists(XY, min_size=3, max_size=4)}))
+FLOAT = st.floats(-10.0, 10.0)
+COMMON = {"v": st.just(1), "id": st.integers(0, 5), "tick": st.integers(0, 5), "t": FLOAT}
+OBSTACLES = st.lists(OBSTACLE, max_size=3)
+SENSE = st.fixed_dictionaries({
+    **COMMON, "pose": st.lists(FLOAT, min_size=3, max_size=3), "obstacles": OBSTACLES,
+    "clock": st.sampled_from(["lockstep", "realtime"]),
+    "members": st.lists(st.integers(0, 5), max_size=4)})
+STATE = st.fixed_dictionaries({
+    **COMMON, "seq": st.integers(0, 5), "pose": st.lists(FLOAT, min_size=3, max_size=3),
+    "obstacles": OBSTACLES, "velocity": XY, "stamp": FLOAT})
+COMMAND = st.fixed_dictionaries({**COMMON, "cmd": XY})
+
+
+def with_crc(obj: dict) -> bytes:
+    """A state's payload as State.encode ends it: the CRC-32 of what comes before."""
+    body = pack({**obj, "crc": b"\0\0\0\0"})[:-len(CRC_TAIL) - 4]
+    return body + CRC_TAIL + zlib.crc32(body).to_bytes(4, "big")
+
+
+@st.composite
+def spoiled(draw, message: st.SearchStrategy) -> dict:
+    """A well-formed message, or one with a few values (or obstacle values) replaced."""
+    obj = draw(message)
+    for _ in range(draw(st.integers(0, 3))):
+        obstacles = obj["obstacles"] if isinstance(obj.get("obstacles"), list) else []
+        dicts = [o for o in obstacles if isinstance(o, dict)]
+        target = draw(st.sampled_from(dicts)) if dicts and draw(st.booleans()) else obj
+        target[draw(st.sampled_from(sorted(set(target) - {"v"})))] = draw(JUNK)
+    return obj
+
+
+FAST = {Sense: "_plain_sense", State: "_plain_state", Command: "_plain_command"}
+BASES = [
+    Sense(2, 7, 0.35, (1.0, -2.0, 0.5), (Circle((3.8, -1.8), 0.4),
+                                        Segment((0.0, 1.0), (2.0, 1.0))), "lockstep", (0, 2, 3)),
+    State(2, 7, 0.35, 8, (1.0, -2.0, 0.5), (Segment((0.0, 1.0), (2.0, 1.0)),
+                                           Circle((3.8, -1.8), 0.4)), (0.1, 0.2), 9.5),
+    Command(2, 7, 0.35, (0.3, -0.1))]
+
+
+def wire(kind: type, obj: dict) -> bytes:
+    return with_crc(obj) if kind is State else pack(obj)
+
+
+def outcome(kind: type, payload: bytes):
+    try:
+        return kind.decode(payload)
+    except MessageError as exc:
+        return exc.reason
+
+
+def assert_decoded_as_without_the_fast_path(kind: type, payload: bytes) -> None:
+    got = outcome(kind, payload)
+    with mock.patch.object(messages, FAST[kind], lambda o: None):
+        want = outcome(kind, payload)
+    assert got == want and type(got) is type(want), unpack(payload)
+
+
+@pytest.mark.parametrize(("kind", "strategy"), [(Sense, SENSE), (State, STATE),
+                                                (Command, COMMAND)], ids=FAST.values())
+@settings(max_examples=500, deadline=None)
+@given(data=st.data())
+def test_the_fast_path_decodes_as_the_full_validation(kind, strategy, data):
+    assert_decoded_as_without_the_fast_path(kind, wire(kind, data.draw(spoiled(strategy))))
+
+
+def one_value_off(obj: dict):
+    """`obj` with one value, or one element of a list, or one obstacle's value, replaced by
+    each of NEAR: every near miss of a well-formed message."""
+    for key, value in obj.items():
+        places = [(obj, key)]
+        if isinstance(value, list):
+            places += [(value, k) for k in range(len(value))]
+            for item in value:
+                if isinstance(item, dict):
+                    places += [(item, k) for k in item]
+                    places += [(item[k], m) for k in item if isinstance(item[k], list)
+                               for m in range(len(item[k]))]
+        for where, k in places:
+            for junk in NEAR:
+                was = where[k]
+                where[k] = junk
+                yield obj
+                where[k] = was
+
+
+@pytest.mark.parametrize("message", BASES, ids=FAST.values())
+def test_near_misses_decode_as_the_full_validation(message):
+    tried = 0
+    for obj in one_value_off(unpack(message.encode())):
+        assert_decoded_as_without_the_fast_path(type(message), wire(type(message), obj))
+        tried += 1
+    assert tried >= 6 * len(NEAR)
+
+
+@pytest.mark.parametrize("message", BASES, ids=FAST.values())
+def test_what_the_senders_write_takes_the_fast_path(message):
+    assert getattr(messages, FAST[type(message)])(unpack(message.encode())) == message
