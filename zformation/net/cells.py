@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 
 Cell = tuple[int, int]
 
@@ -20,6 +21,7 @@ def cell_of(x: float, y: float, side: float) -> Cell:
     return math.floor(x / side), math.floor(y / side)
 
 
+@lru_cache(maxsize=1 << 16)
 def window(cell: Cell) -> frozenset[Cell]:
     """The 3 × 3 cells around `cell`: whose states a robot in `cell` uses."""
     cx, cy = cell
@@ -36,7 +38,12 @@ def subscription(x: float, y: float, side: float, margin: float) -> frozenset[Ce
     (Chebyshev) of it, so that the window it needs next tick, after moving less than
     `margin`, is declared a tick ahead (a declaration made before our command reaches the
     router before anything published after that command's effects)."""
-    lo, hi = cell_of(x - margin, y - margin, side), cell_of(x + margin, y + margin, side)
+    return _block(cell_of(x - margin, y - margin, side), cell_of(x + margin, y + margin, side))
+
+
+@lru_cache(maxsize=1 << 16)
+def _block(lo: Cell, hi: Cell) -> frozenset[Cell]:
+    """The cells from lo to hi and one around."""
     return frozenset((cx, cy) for cx in range(lo[0] - 1, hi[0] + 2)
                      for cy in range(lo[1] - 1, hi[1] + 2))
 

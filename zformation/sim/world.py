@@ -29,6 +29,7 @@ class World:
     def __init__(self, config: Config, rng: np.random.Generator | None = None):
         self.config = config
         self.ids = np.array(config.ids)
+        self._rows = {rid: row for row, rid in enumerate(config.ids)}
         self.poses = np.array([r.pose for r in config.robots], dtype=float)
         self.inputs = np.zeros((len(self.ids), 2))
         self.obstacles = ObstacleSet(config.obstacles)
@@ -39,7 +40,7 @@ class World:
         self._noisy_obstacles = w.obstacle_noise > 0.0
 
     def index(self, robot_id: int) -> int:
-        return int(np.searchsorted(self.ids, robot_id))
+        return self._rows[robot_id]
 
     def visible(self) -> np.ndarray:
         """(N, K): obstacle k is within sensor range of robot i's centre."""
