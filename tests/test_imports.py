@@ -139,14 +139,21 @@ def test_the_rule_sees_every_import():
     assert ("zformation.net.zenoh_session", "zformation.net.endpoints") in EDGES
 
 
-def test_the_cores_and_the_batch_path_load_no_zenoh():
+def test_the_cores_and_the_batch_path_load_no_zenoh(tmp_path):
     """WorldCore, RobotCore and the batch simulation are pure: importing them (and all
-    they import) loads no Zenoh, so their rules run and are tested without a network."""
+    they import) and running both batch paths (the cores on the in-memory bus, and the
+    vectorised fleet) loads no Zenoh, so their rules run and are tested without a network."""
     import subprocess
     import sys
 
-    code = ("import sys, zformation.nodes.world_core, zformation.nodes.robot_core, "
-            "zformation.sim.batch; print(sorted(m for m in sys.modules if 'zenoh' in m))")
+    config = Path(__file__).resolve().parent.parent / "configs" / "paper_fig5.toml"
+    code = ("import sys, zformation.nodes.world_core, zformation.nodes.robot_core\n"
+            "from zformation.config import load_config\n"
+            "from zformation.sim.batch import run_batch\n"
+            "for local in (False, True):\n"
+            f"    run_batch(load_config({str(config)!r}, ['scenario.duration=0.5']),\n"
+            f"              {str(tmp_path / 'run.mcap')!r}, local=local)\n"
+            "print(sorted(m for m in sys.modules if 'zenoh' in m))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == "[]"

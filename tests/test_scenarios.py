@@ -108,8 +108,9 @@ def test_same_config_and_seed_give_a_byte_identical_log(tmp_path):
     assert np.linalg.norm(first[-1, :, :2] - second[-1, :, :2], axis=-1).min() > 1e-4
 
 
-def test_local_view_path_equals_vectorised_path(tmp_path):
-    """Each robot's RobotController (what a robot process runs) gives the fleet's run."""
+def test_the_cores_path_equals_the_vectorised_path(tmp_path):
+    """The world's and each robot's cores on the in-memory bus (what the processes run)
+    give the vectorised fleet's run."""
     config = load_config(CONFIGS / "paper_fig5.toml", [NO_VIEWER, "scenario.duration=20"])
     run_batch(config, tmp_path / "fleet.mcap")
     run_batch(config, tmp_path / "local.mcap", local=True)

@@ -410,9 +410,11 @@ def test_impairs_are_events_and_bad_ones_are_counted():
 @pytest.mark.parametrize("links", [(), ("links.loss=0.2", 'links.delay="100ms"',
                                          'links.jitter="20ms"')], ids=["perfect", "impaired"])
 def test_lockstep_world_and_robot_cores_in_process_equal_the_batch_run(tmp_path, links):
-    """WorldCore and four RobotCores exchanging their messages in memory, in the order a
-    router delivers them, compute exactly the batch run's truth (over impaired links too:
-    delays in simulated time)."""
+    """WorldCore and four RobotCores exchanging their messages through one queue for all,
+    in the order a router delivers them, compute exactly the batch run's truth: the
+    vectorised fleet's over perfect links; over impaired ones (delays in simulated time)
+    the cores' on the batch's bus, where each core takes its own inbox in turn: how the
+    deliveries from different senders interleave does not change a lockstep run."""
     cfg = config("scenario.duration=3", *links)
     clock = FakeClock()
     world = WorldCore(cfg, "lockstep", clock)

@@ -139,13 +139,14 @@ class RobotCore:
         policy.new_tick(sense)
         return out + self.try_command()
 
-    def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None
-                 ) -> list[Out]:
-        """A state that came on the subscription of `cell`, from the key of `sender`."""
+    def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None,
+                 state: State | None = None) -> list[Out]:
+        """A state that came on the subscription of `cell`, from the key of `sender`;
+        `state`: the payload decoded already (the batch's bus decodes once for all)."""
         self.delivered += 1
         if self.realtime and self.cell is not None and not cells.hears(self.cell, cell):
             return []  # a cell we listen to ahead of need: not decoded
-        state = self._decode(State.decode, payload)
+        state = state or self._decode(State.decode, payload)
         if state is None:
             return []
         if sender is not None and sender != state.id:

@@ -1,11 +1,13 @@
 """Batch simulation: the world and every robot in one process, faster than real time.
 
-Per control tick k (t = k Δt): log the truth, sense, every robot shares its state in its
-cell, every robot computes its command from its own sense and the states of tick k that it
-hears (its cell window, as a robot process; law 18 or 20),
-then the world integrates Δt under the held commands. The fleet's laws are evaluated in
-one vectorised ``control_update``: the same function a robot process calls on its local
-view through ``RobotController`` (``local=True`` runs those controllers instead).
+Two paths give the same run. Where every robot sees what the world has (perfect links, no
+obstacle noise), the fast one: per control tick k (t = k Δt) log the truth, sense, every
+robot shares its state in its cell, the fleet's commands from its senses and the states of
+tick k in each robot's cell window (law 18 or 20) in one vectorised ``control_update``
+(the function a robot's ``RobotController`` calls on its local view), then the world
+integrates Δt under the held commands. Otherwise (or ``local=True``) the lockstep
+``WorldCore`` and a ``RobotCore`` per robot, the objects the processes run, exchange their
+messages on the in-memory bus (``zformation.sim.memory_bus``): a lockstep run is that.
 """
 
 from __future__ import annotations
@@ -18,16 +20,16 @@ import numpy as np
 from zformation.config import Config
 from zformation.control.laws import control_update, neighbour_edges, obstacle_push
 from zformation.control.planner import Reference, fleet_view
-from zformation.control.robot import RobotController
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.net import keys
-from zformation.net.cells import Cell, hears, pose_cell
-from zformation.net.messages import Event, LinkReport, State, Truth, encode_obstacles
+from zformation.net.cells import pose_cell
+from zformation.net.messages import Event, State, Truth, encode_obstacles
 from zformation.net.plan_message import PlanMessage
-from zformation.net.receiver import Receiver, report_due
+from zformation.nodes.robot_core import RobotCore
+from zformation.nodes.world_core import WorldCore, WorldSim
 from zformation.runlog import RunLogWriter
-from zformation.sim.collisions import CollisionMonitor
-from zformation.sim.world import Reading, World
+from zformation.sim.memory_bus import MemoryBus, SimClock
+from zformation.sim.world import World
 from zformation.viz.viewer import Viewer, write_log
 
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
@@ -73,91 +75,88 @@ class _Fleet:
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
 
 
-def _robot_step(ctl: RobotController, receiver: Receiver, sense: Reading, states: list[State],
-                payloads: list[bytes], cells: list[Cell], own: Cell, t: float) -> np.ndarray:
-    """One robot's tick as its process does it: offer what it hears (the states published
-    in its cell window), deliver, command."""
-    heard = {state.id for state, cell in zip(states, cells, strict=True)
-             if state.id != ctl.id and hears(own, cell)}
-    for state, payload in zip(states, payloads, strict=True):
-        if state.id in heard:
-            receiver.offer(state, payload, t, sense.pose[:2])
-    receiver.deliver(t)
-    return ctl.step(sense.pose, sense.obstacles, receiver.views(t, heard), t)
-
-
 def run_batch(config: Config, out: str | Path, local: bool = False,
               chunk_size: int = BATCH_CHUNK) -> BatchResult:
     """Simulate `config` and write its run log to `out` (MCAP chunks of `chunk_size`)."""
-    rng = np.random.default_rng(np.random.SeedSequence(config.scenario.seed).spawn(1)[0])
-    world = World(config, rng)
-    fleet_name = config.scenario.name
-    dt = 1.0 / config.control.rate
-    ids = config.ids
-    truth_key = keys.world_key(fleet_name, "truth")
-    side = config.runtime.cell_side(config.control.interaction_range)
-    events_key = keys.world_key(fleet_name, "events")
-    # per-robot path when robots see different things (noise, links) or when asked
+    # the cores when robots see different things (noise, links) or when asked
     per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
-    controllers = [RobotController(i, config) for i in ids] if per_robot else []
-    receivers = [Receiver(config, i) for i in ids] if per_robot else []
-    fleet = None if per_robot else _Fleet(config)
-    monitor = CollisionMonitor(config, world.obstacles)
-    links_keys = [keys.robot_key(fleet_name, i, "links") for i in ids]
-    report_every = max(1, int(round(config.control.rate)))
     viewer = Viewer(config) if config.viewer.enabled else None
-    plan_key, planned = keys.world_key(fleet_name, "plan"), 0  # plans logged so far
     with RunLogWriter(out, config.to_json(), chunk_size=chunk_size) as log:
-        log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
-        if viewer:
-            write_log(log, viewer.set_obstacles(config.obstacles, 0))
-        for k in range(config.ticks + 1):
-            t = k * dt
-            t_ns = seconds_to_ns(t)
-            truth = Truth(k, t, ids, tuple(map(tuple, world.poses)))
-            log.write(truth_key, t_ns, truth.encode())
-            if viewer:
-                write_log(log, viewer.truth(truth, t_ns))
-            if k == config.ticks:
-                break
-            senses = world.sense()
-            velocity = (fleet.velocity if fleet is not None
-                        else np.array([ctl.velocity for ctl in controllers]))
-            states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
-                            (float(velocity[n, 0]), float(velocity[n, 1])), t)
-                      for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
-            payloads = [state.encode() for state in states]
-            cells = [pose_cell(s.pose, config.control.offset, side) for s in states]
-            for rid, cell, payload in zip(ids, cells, payloads, strict=True):
-                log.write(keys.state_key(fleet_name, rid, cell), t_ns, payload)
-            if fleet is None:
-                world.inputs = np.array([
-                    _robot_step(ctl, receiver, s, states, payloads, cells, own, t)
-                    for ctl, receiver, s, own in zip(controllers, receivers, senses, cells,
-                                                     strict=True)])
-                for key, receiver in zip(links_keys, receivers, strict=True):
-                    if report_due(k, receiver.id, report_every):
-                        _report(log, viewer, key, t_ns,
-                                LinkReport(receiver.id, t, receiver.diagnostics()))
-            else:
-                poses = np.array([s.pose for s in senses])
-                world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
-                                          world, t, [s.obstacles for s in senses])
-            reference = (controllers[0].reference if per_robot
-                         else fleet.reference if fleet is not None else None)
+        collisions = (_run_cores if per_robot else _run_fleet)(config, log, viewer)
+    return BatchResult(Path(out), config.ticks, collisions)
+
+
+def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
+    """The world's and every robot's core on the in-memory bus; the log takes what the
+    recorder of a lockstep run would but the senses and commands, and every plan and
+    replan of the first robot (each robot plans alike)."""
+    clock = SimClock()
+    world = WorldCore(config, "lockstep", clock)
+    robots = [RobotCore(config, rid, clock) for rid in config.ids]
+    lead = robots[0]
+    lead_cmd = keys.robot_key(config.scenario.name, lead.id, "cmd")
+    plan_key = keys.world_key(config.scenario.name, "plan")
+    planned = 1  # the world publishes the first plan
+
+    def record(key: str, t: float, payload: bytes) -> None:
+        nonlocal planned
+        if key == lead_cmd:
+            reference = lead.controller.reference
             for plan in reference.plans[planned:] if reference is not None else ():
                 log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
                 planned += 1
-            path = world.advance(dt, config.substeps)
-            for event in monitor.check(path, t + dt):
-                _event(log, viewer, events_key, event)
-        for key, receiver in zip(links_keys, receivers, strict=True) if per_robot else ():
-            if not report_due(config.ticks - 1, receiver.id, report_every):  # a final one
-                last = (config.ticks - 1) * dt  # at the last tick, as the robots send it
-                _report(log, viewer, key, seconds_to_ns(last),
-                        LinkReport(receiver.id, last, receiver.diagnostics()))
-        _event(log, viewer, events_key, Event(t, "end", None, {"ticks": config.ticks}))
-    return BatchResult(Path(out), config.ticks, monitor.count)
+        if key.endswith(("/sense", "/cmd")):
+            return
+        t_ns = seconds_to_ns(t)
+        log.write(key, t_ns, payload)
+        if viewer:
+            write_log(log, viewer.take(key, t_ns, payload))
+
+    MemoryBus(world, robots, clock, record).run()
+    return world.sim.monitor.count
+
+
+def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
+    """The vectorised path: the world model and ``_Fleet``, every robot hearing every
+    state of its cell window at once."""
+    sim = WorldSim(config)
+    world, monitor, truth_key, events_key = sim.world, sim.monitor, sim.truth_key, sim.events_key
+    fleet_name = config.scenario.name
+    dt = 1.0 / config.control.rate
+    ids = config.ids
+    side = config.runtime.cell_side(config.control.interaction_range)
+    fleet = _Fleet(config)
+    plan_key, planned = keys.world_key(fleet_name, "plan"), 0  # plans logged so far
+    log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
+    if viewer:
+        write_log(log, viewer.set_obstacles(config.obstacles, 0))
+    for k in range(config.ticks + 1):
+        t = k * dt
+        t_ns = seconds_to_ns(t)
+        truth = Truth(k, t, ids, tuple(map(tuple, world.poses)))
+        log.write(truth_key, t_ns, truth.encode())
+        if viewer:
+            write_log(log, viewer.truth(truth, t_ns))
+        if k == config.ticks:
+            break
+        senses = world.sense()
+        states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
+                        (float(fleet.velocity[n, 0]), float(fleet.velocity[n, 1])), t)
+                  for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
+        for rid, state in zip(ids, states, strict=True):
+            cell = pose_cell(state.pose, config.control.offset, side)
+            log.write(keys.state_key(fleet_name, rid, cell), t_ns, state.encode())
+        poses = np.array([s.pose for s in senses])
+        world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
+                                  world, t, [s.obstacles for s in senses])
+        for plan in fleet.reference.plans[planned:] if fleet.reference is not None else ():
+            log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
+            planned += 1
+        path = world.advance(dt, config.substeps)
+        for event in monitor.check(path, t + dt):
+            _event(log, viewer, events_key, event)
+    _event(log, viewer, events_key, Event(t, "end", None, {"ticks": config.ticks}))
+    return monitor.count
 
 
 def _event(log: RunLogWriter, viewer: Viewer | None, key: str, event: Event) -> None:
@@ -165,10 +164,3 @@ def _event(log: RunLogWriter, viewer: Viewer | None, key: str, event: Event) -> 
     log.write(key, t_ns, event.encode())
     if viewer:
         write_log(log, [viewer.event(event, t_ns)])
-
-
-def _report(log: RunLogWriter, viewer: Viewer | None, key: str, t_ns: int,
-            report: LinkReport) -> None:
-    log.write(key, t_ns, report.encode())
-    if viewer:
-        write_log(log, [viewer.links(report, t_ns)])

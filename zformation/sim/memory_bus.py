@@ -1,0 +1,157 @@
+"""The router of a batch run: a lockstep ``WorldCore`` and one ``RobotCore`` per robot in
+one process, the same objects the world and robot processes run, with no Zenoh.
+
+Delivery rule, a router's: a message goes, as it is published, to the log (``record``) and
+to the inbox of every core that subscribes to its key, in publish order: a sense to its
+robot, a command to the world, the world's events to every robot, a state to every robot
+whose ``cells`` (its subscription, as it declared it at its last sense) hold the cell of
+its key, its own included (a router loops it back). The cores then take their inboxes in
+turn, the world and the robots in id order, each its whole inbox, until all are empty;
+then the clock moves to the earliest timer of a core, which is called; the run is over
+when no core has one. Each core sees its messages in the order they were published, as
+from a router; how deliveries from different senders interleave does not change a
+lockstep run. Time is simulated: the clock reads the world's time (a state's stamp is its
+t, link delays are in simulated seconds as lockstep has them) but for the timers, and a
+message is logged at the time of the core that published it.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import insort
+from collections import deque
+from collections.abc import Callable, Sequence
+
+from zformation.net import keys
+from zformation.net.cells import Cell
+from zformation.net.messages import State
+from zformation.nodes.core_kit import Clock
+from zformation.nodes.robot_core import Out, RobotCore
+from zformation.nodes.world_core import Put, WorldCore
+
+SENSE, STATE, EVENT = range(3)  # what a robot's inbox holds
+# kind, payload, the state's cell, its sender and the state decoded (once for all)
+Delivery = tuple[int, bytes, Cell | None, int | None, State | None]
+
+
+class SimClock(Clock):
+    """Simulated seconds, for both of a core's clocks: what the bus sets."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def wall(self) -> float:
+        return self.now
+
+
+class MemoryBus:
+    """`world` and `robots` (on `clock`) exchanging their messages; `record(key, t,
+    payload)` takes every message as it is published, `t` its publisher's time [s]."""
+
+    def __init__(self, world: WorldCore, robots: Sequence[RobotCore], clock: SimClock,
+                 record: Callable[[str, float, bytes], None]):
+        self.world, self.robots, self.clock, self.record = world, robots, clock, record
+        fleet = world.fleet
+        self.senses = {keys.robot_key(fleet, robot.id, "sense"): robot.id for robot in robots}
+        self.events_key = world.sim.events_key
+        self.cmd_keys = {robot.id: keys.robot_key(fleet, robot.id, "cmd") for robot in robots}
+        self.links_keys = {robot.id: keys.robot_key(fleet, robot.id, "links")
+                           for robot in robots}
+        self.listeners: dict[Cell, list[int]] = {}  # cell -> ids subscribed to it, sorted
+        self.subscribed: dict[int, frozenset[Cell]] = {}
+        self.commands: deque[tuple[str, bytes]] = deque()  # the world's inbox
+        self.inboxes: dict[int, deque[Delivery]] = {robot.id: deque() for robot in robots}
+
+    def run(self) -> None:
+        """The world up for every robot, every robot's token up for the world, then every
+        message and timer until none is left."""
+        for robot in self.robots:
+            robot.on_world(True)
+            self._subscribe(robot)
+        for robot in self.robots:
+            self._from_world(self.world.on_liveliness(
+                keys.alive_key(self.world.fleet, "robot", robot.id), True))
+        while True:
+            self._drain()
+            if not self._timers():
+                return
+
+    def _drain(self) -> None:
+        """Each core in turn takes its whole inbox, until every inbox is empty."""
+        busy = True
+        while busy:
+            busy = bool(self.commands)
+            while self.commands:
+                self._from_world(self.world.on_command(*self.commands.popleft()))
+            for robot in self.robots:
+                inbox = self.inboxes[robot.id]
+                busy = busy or bool(inbox)
+                while inbox:
+                    kind, payload, cell, sender, state = inbox.popleft()
+                    if kind == STATE:
+                        assert cell is not None
+                        outs = robot.on_state(payload, cell, sender, state)
+                    elif kind == SENSE:
+                        outs = robot.on_sense(payload)
+                        self._subscribe(robot)
+                    else:
+                        outs = robot.on_event(payload)
+                    if outs:
+                        self._from_robot(robot, outs)
+
+    def _from_world(self, puts: list[Put]) -> None:
+        t = self.world.world.t
+        self.clock.now = max(self.clock.now, t)
+        for put in puts:
+            self.record(put.key, t, put.payload)
+            rid = self.senses.get(put.key)
+            if rid is not None:
+                self.inboxes[rid].append((SENSE, put.payload, None, None, None))
+            elif put.key == self.events_key:
+                for inbox in self.inboxes.values():
+                    inbox.append((EVENT, put.payload, None, None, None))
+
+    def _from_robot(self, robot: RobotCore, outs: list[Out]) -> None:
+        t = robot.sense.t if robot.sense is not None else 0.0
+        for out in outs:
+            if out.leaf == "state":
+                assert out.cell is not None
+                self.record(keys.state_key(self.world.fleet, robot.id, out.cell), t,
+                            out.payload)
+                state = State.decode(out.payload)  # once, for every listener
+                for rid in self.listeners.get(out.cell, ()):
+                    self.inboxes[rid].append((STATE, out.payload, out.cell, robot.id, state))
+            elif out.leaf == "cmd":
+                key = self.cmd_keys[robot.id]
+                self.record(key, t, out.payload)
+                self.commands.append((key, out.payload))
+            else:
+                self.record(self.links_keys[robot.id], t, out.payload)
+
+    def _subscribe(self, robot: RobotCore) -> None:
+        """Follow the cells `robot` listens to (they move with it, at each sense)."""
+        cells, before = robot.cells, self.subscribed.get(robot.id, frozenset())
+        if cells == before:
+            return
+        for cell in before - cells:
+            self.listeners[cell].remove(robot.id)
+        for cell in cells - before:
+            insort(self.listeners.setdefault(cell, []), robot.id)
+        self.subscribed[robot.id] = cells
+
+    def _timers(self) -> bool:
+        """Move the clock to the earliest timer and call the cores due; False: none has one."""
+        cores: list[WorldCore | RobotCore] = [self.world, *self.robots]
+        due = min(core.next_timer() for core in cores)
+        if due == math.inf:
+            return False
+        self.clock.now = max(self.clock.now, due)
+        if self.world.next_timer() <= self.clock.now:
+            self._from_world(self.world.on_timer())
+        for robot in self.robots:
+            if robot.next_timer() <= self.clock.now:
+                self._from_robot(robot, robot.on_timer())
+        return True
