@@ -12,9 +12,19 @@ from hypothesis import strategies as st
 
 from zformation.control.geometry import Circle, Segment
 from zformation.net import messages
-from zformation.net.messages import CRC_TAIL, Command, MessageError, Sense, State, pack, unpack
+from zformation.net.messages import (
+    CRC_TAIL,
+    Command,
+    MessageError,
+    Sense,
+    State,
+    Truth,
+    pack,
+    unpack,
+)
 
-NEAR = [0.0, -1.0, 1, -1, True, None, "x", float("nan"), float("inf"), 1e308]
+NEAR = [0.0, -1.0, 1, -1, True, None, "x", float("nan"), float("inf"), 1e308, [1.0, 2.0],
+        [1.0, 2.0, 3.0, 4.0]]
 JUNK = st.one_of(st.sampled_from(NEAR), st.floats(),
                  st.lists(st.one_of(st.sampled_from(NEAR), st.integers(-2, 3), st.floats(-5, 5)),
                           max_size=4))
@@ -36,6 +46,10 @@ STATE = st.fixed_dictionaries({
     **COMMON, "seq": st.integers(0, 5), "pose": st.lists(FLOAT, min_size=3, max_size=3),
     "obstacles": OBSTACLES, "velocity": XY, "stamp": FLOAT})
 COMMAND = st.fixed_dictionaries({**COMMON, "cmd": XY})
+TRUTH = st.integers(0, 4).flatmap(lambda n: st.fixed_dictionaries({
+    "v": st.just(1), "tick": st.integers(0, 5), "t": FLOAT,
+    "ids": st.lists(st.integers(-2, 9), min_size=n, max_size=n),
+    "poses": st.lists(st.lists(FLOAT, min_size=3, max_size=3), min_size=n, max_size=n)}))
 
 
 def with_crc(obj: dict) -> bytes:
@@ -56,13 +70,15 @@ def spoiled(draw, message: st.SearchStrategy) -> dict:
     return obj
 
 
-FAST = {Sense: "_plain_sense", State: "_plain_state", Command: "_plain_command"}
+FAST = {Sense: "_plain_sense", State: "_plain_state", Command: "_plain_command",
+        Truth: "_plain_truth"}
 BASES = [
     Sense(2, 7, 0.35, (1.0, -2.0, 0.5), (Circle((3.8, -1.8), 0.4),
                                         Segment((0.0, 1.0), (2.0, 1.0))), "lockstep", (0, 2, 3)),
     State(2, 7, 0.35, 8, (1.0, -2.0, 0.5), (Segment((0.0, 1.0), (2.0, 1.0)),
                                            Circle((3.8, -1.8), 0.4)), (0.1, 0.2), 9.5),
-    Command(2, 7, 0.35, (0.3, -0.1))]
+    Command(2, 7, 0.35, (0.3, -0.1)),
+    Truth(7, 0.35, (0, 2, 3), ((1.0, -2.0, 0.5), (0.0, 1.5, -3.1), (2.0, 2.0, 0.0)))]
 
 
 def wire(kind: type, obj: dict) -> bytes:
@@ -84,7 +100,8 @@ def assert_decoded_as_without_the_fast_path(kind: type, payload: bytes) -> None:
 
 
 @pytest.mark.parametrize(("kind", "strategy"), [(Sense, SENSE), (State, STATE),
-                                                (Command, COMMAND)], ids=FAST.values())
+                                                (Command, COMMAND), (Truth, TRUTH)],
+                         ids=FAST.values())
 @settings(max_examples=500, deadline=None)
 @given(data=st.data())
 def test_the_fast_path_decodes_as_the_full_validation(kind, strategy, data):

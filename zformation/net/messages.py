@@ -6,6 +6,7 @@ reason, which receivers count and drop (never a crash). Pure: no zenoh here.
 
 from __future__ import annotations
 
+import itertools
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -178,6 +179,17 @@ def _plain_state(o: dict) -> State | None:
                  (velocity[0], velocity[1]), cast(float, stamp))
 
 
+def _plain_truth(o: dict) -> Truth | None:
+    tick, t, ids, poses = o.get("tick"), o.get("t"), o.get("ids"), o.get("poses")
+    if (type(tick) is not int or tick < 0 or type(ids) is not list or type(poses) is not list
+            or len(ids) != len(poses) or len(ids) > MAX_ROBOTS
+            or not set(map(type, ids)) <= {int} or not set(map(type, poses)) <= {list}
+            or not set(map(len, poses)) <= {3}
+            or not _finite_floats((t, *itertools.chain.from_iterable(poses)))):
+        return None
+    return Truth(tick, cast(float, t), tuple(ids), tuple(map(tuple, poses)))
+
+
 def _plain_command(o: dict) -> Command | None:
     rid, tick, t, cmd = o.get("id"), o.get("tick"), o.get("t"), o.get("cmd")
     if (type(rid) is not int or type(tick) is not int or rid < 0 or tick < 0
@@ -305,6 +317,9 @@ class Truth:
     @classmethod
     def decode(cls, data: bytes) -> Truth:
         o = unpack(data)
+        fast = _plain_truth(o)
+        if fast is not None:
+            return fast
         ids, poses = o.get("ids"), o.get("poses")
         if (not isinstance(ids, list) or not isinstance(poses, list)
                 or len(ids) != len(poses) or len(ids) > MAX_ROBOTS):
