@@ -79,7 +79,7 @@ def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarr
     if not paired:
         p, center, radius = p[:, None, :], center[None, :, :], radius[None, :]
     delta = p - center
-    norm = np.linalg.norm(delta, axis=-1)
+    norm = np.sqrt(np.add.reduce(delta * delta, axis=-1))  # np.linalg.norm's sum, leaner
     unit = np.where(norm[..., None] > 0.0, delta / np.where(norm > 0.0, norm, 1.0)[..., None],
                     np.array([1.0, 0.0]))
     return center + radius[..., None] * unit

@@ -116,7 +116,7 @@ def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
     if closest.shape[1] == 0:
         return np.zeros_like(p)
     z = closest - p[:, None, :]
-    in_range = valid & (np.einsum("nkc,nkc->nk", z, z) < params.d_obstacle**2)
+    in_range = valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2)
     s = sigma_norm(z, params.epsilon)
     phi = np.where(in_range, phi_beta(s, params.h, params.d_beta), 0.0)
     return np.einsum("nk,nkc->nc", phi, sigma_gradient(z, params.epsilon))
@@ -124,7 +124,7 @@ def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
 
 def navigation(p: np.ndarray, goal: np.ndarray, params: LawParams) -> np.ndarray:
     """u_i^γ = −sat(c₁^γ (p_i − p_r)), sat clamping each component (eq. 19)."""
-    return -np.clip(params.c1_gamma * (p - goal), params.sat_min, params.sat_max)
+    return -np.minimum(np.maximum(params.c1_gamma * (p - goal), params.sat_min), params.sat_max)
 
 
 def control_update(p: np.ndarray, integral: np.ndarray, push: np.ndarray,
@@ -162,7 +162,7 @@ def robot_velocity(own_p: np.ndarray, own_integral: np.ndarray, own_push: np.nda
     p[0], p[1:], push[0], push[1:] = own_p, neighbour_p, own_push, neighbour_push
     integral[0] = own_integral
     gap = p[1:] - p[0]
-    j_idx = np.flatnonzero(np.einsum("mc,mc->m", gap, gap) < params.interaction_range**2) + 1
+    j_idx = np.flatnonzero(np.add.reduce(gap * gap, axis=-1) < params.interaction_range**2) + 1
     i_idx = np.zeros_like(j_idx)
     d_alpha = None if neighbour_d_alpha is None else np.asarray(neighbour_d_alpha)[j_idx - 1]
     u, new_integral = control_update(p, integral, push, i_idx, j_idx, goal, params, dt, d_alpha)

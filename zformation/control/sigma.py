@@ -12,7 +12,7 @@ import numpy as np
 def sigma_norm(z: np.ndarray, epsilon: float) -> np.ndarray:
     """‖z‖_σ = (sqrt(1 + ε‖z‖²) − 1)/ε over the last axis (eq. 4)."""
     z = np.asarray(z, dtype=float)
-    return (np.sqrt(1.0 + epsilon * np.sum(z * z, axis=-1)) - 1.0) / epsilon
+    return (np.sqrt(1.0 + epsilon * np.add.reduce(z * z, axis=-1)) - 1.0) / epsilon
 
 
 def sigma_norm_of_distance(s: np.ndarray | float, epsilon: float) -> np.ndarray:
@@ -24,7 +24,7 @@ def sigma_norm_of_distance(s: np.ndarray | float, epsilon: float) -> np.ndarray:
 def sigma_gradient(z: np.ndarray, epsilon: float) -> np.ndarray:
     """σ_ε(z) = z / sqrt(1 + ε‖z‖²), the gradient of ‖z‖_σ (eq. 5)."""
     z = np.asarray(z, dtype=float)
-    return z / np.sqrt(1.0 + epsilon * np.sum(z * z, axis=-1, keepdims=True))
+    return z / np.sqrt(1.0 + epsilon * np.add.reduce(z * z, axis=-1, keepdims=True))
 
 
 def rho_h(s: np.ndarray | float, h: float) -> np.ndarray:
