@@ -109,7 +109,7 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
             return
         t_ns = seconds_to_ns(t)
         log.write(key, t_ns, payload)
-        if viewer:
+        if viewer and "/state/" not in key:  # the viewer draws the truth, not the states
             write_log(log, viewer.take(key, t_ns, payload))
 
     MemoryBus(world, robots, clock, record).run()
