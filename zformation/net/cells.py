@@ -30,7 +30,7 @@ def window(cell: Cell) -> frozenset[Cell]:
 
 def hears(listener: Cell, speaker: Cell) -> bool:
     """Whether a robot in `listener` uses a state published in `speaker`."""
-    return abs(listener[0] - speaker[0]) <= 1 and abs(listener[1] - speaker[1]) <= 1
+    return -1 <= listener[0] - speaker[0] <= 1 and -1 <= listener[1] - speaker[1] <= 1
 
 
 def subscription(x: float, y: float, side: float, margin: float) -> frozenset[Cell]:
@@ -52,4 +52,5 @@ def pose_cell(pose: Sequence[float], offset: float, side: float) -> Cell:
     """The cell of a robot's offset point p = (x + l cos θ, y + l sin θ) (eq. 16): where
     it publishes its state. The world, the robots and the batch run all call this one."""
     x, y, theta = pose[0], pose[1], pose[2]
-    return cell_of(x + offset * math.cos(theta), y + offset * math.sin(theta), side)
+    return (math.floor((x + offset * math.cos(theta)) / side),
+            math.floor((y + offset * math.sin(theta)) / side))  # cell_of, inline: hot
