@@ -18,7 +18,6 @@ message is logged at the time of the core that published it.
 from __future__ import annotations
 
 import math
-from bisect import insort
 from collections import deque
 from collections.abc import Callable, Sequence
 
@@ -60,7 +59,7 @@ class MemoryBus:
         self.cmd_keys = {robot.id: keys.robot_key(fleet, robot.id, "cmd") for robot in robots}
         self.links_keys = {robot.id: keys.robot_key(fleet, robot.id, "links")
                            for robot in robots}
-        self.listeners: dict[Cell, list[int]] = {}  # cell -> ids subscribed to it, sorted
+        self.listeners: dict[Cell, set[int]] = {}  # cell -> ids subscribed to it
         self.subscribed: dict[int, frozenset[Cell]] = {}
         self.commands: deque[tuple[str, bytes]] = deque()  # the world's inbox
         self.inboxes: dict[int, deque[Delivery]] = {robot.id: deque() for robot in robots}
@@ -137,9 +136,9 @@ class MemoryBus:
         if cells == before:
             return
         for cell in before - cells:
-            self.listeners[cell].remove(robot.id)
+            self.listeners[cell].discard(robot.id)
         for cell in cells - before:
-            insort(self.listeners.setdefault(cell, []), robot.id)
+            self.listeners.setdefault(cell, set()).add(robot.id)
         self.subscribed[robot.id] = cells
 
     def _timers(self) -> bool:
