@@ -243,14 +243,15 @@ class RobotCore:
                 self._take(state, payload, cell, at, policy, tick)
         return [Out("state", own, tick.cell)] + self._command()
 
-    def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None
-                 ) -> list[Out]:
-        """A state that came on the subscription of `cell`, from the key of `sender`."""
+    def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None,
+                 state: State | None = None) -> list[Out]:
+        """A state that came on the subscription of `cell`, from the key of `sender`;
+        `state`: the payload decoded already (the batch's bus decodes once for all)."""
         self.counts.delivered += 1
         policy, tick = self.policy, self.tick
         if policy is not None and tick is not None and not policy.hears(tick, cell):
             return []  # not decoded
-        state = self._decode(State.decode, payload)
+        state = state or self._decode(State.decode, payload)
         if state is None:
             return []
         if sender is not None and sender != state.id:
