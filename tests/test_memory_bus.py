@@ -106,4 +106,4 @@ def test_a_state_reaches_the_robots_whose_cells_hold_its_cell(tmp_path, spacing,
     config = grid(tmp_path, 2, spacing, "scenario.duration=1")
     _, robots, _ = bus_run(config)
     for robot in robots:
-        assert robot.delivered == heard * config.ticks, robot.id
+        assert robot.counts.delivered == heard * config.ticks, robot.id

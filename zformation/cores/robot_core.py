@@ -310,7 +310,7 @@ class RobotCore:
         self.log(f"world ended the run at t = {event.t:.2f} s")
         self.done = True
         if self.tick is not None and (
-                not report_due(self.tick.sense.tick, self.id, self._report_every)
+                not report_due(self.tick.sense.tick, self.id, self.report_every)
                 or self.counts.rejected.total != self.counts.reported):
             return [self.link_report()]  # a final report, with the whole run
         return []
@@ -370,7 +370,8 @@ class RobotCore:
 
     # -- output -----------------------------------------------------------------------------
     @property
-    def _report_every(self) -> int:
+    def report_every(self) -> int:
+        """Ticks between two /links reports: once a second of simulated time."""
         return max(1, int(round(self.config.control.rate)))
 
     def _command(self) -> list[Out]:
@@ -391,7 +392,7 @@ class RobotCore:
         payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
         self.tick = replace(tick, cmd=payload)
         out = [Out("cmd", payload, cmd=v_omega)]
-        if report_due(sense.tick, self.id, self._report_every):
+        if report_due(sense.tick, self.id, self.report_every):
             out.append(self.link_report())
         return out
 
