@@ -770,9 +770,13 @@ def main():
             rounds = n + 1
         seconds, last_tick, ended_before = time.monotonic() - started, seen["tick"], seen["end"]
         # The fence every node uses before leaving: the recorder answers from its own loop
-        # once it has handled all this session put before the query.
-        synced = any(r.ok is not None
-                     for r in session.get(f"zf/{FLEET}/recorder/sync", timeout=120))
+        # once it has handled all this session put before the query. A recorder still
+        # working through the flood may take longer than a query lives (the router gives
+        # up on it): ask again, each query fencing all the one before did.
+        synced, deadline = False, time.monotonic() + 120
+        while not synced and time.monotonic() < deadline:
+            synced = any(r.ok is not None
+                         for r in session.get(f"zf/{FLEET}/recorder/sync", timeout=10))
         print(json.dumps({"sent": sent, "rounds": rounds, "first_tick": first_tick,
                           "last_tick": last_tick, "ended_before": ended_before,
                           "seconds": seconds, "synced": synced,
