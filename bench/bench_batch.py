@@ -1,15 +1,23 @@
 """Benchmark of the batch simulation: ticks per second, real-time factor, peak memory.
 
-Each fleet size runs in its own process (so that peak RSS is its own), logging on, on a
-grid fleet (consensus law, c = 5 m, spacing 2 m) with one obstacle per 16 robots.
-Usage: python bench/bench_batch.py [--sizes 4,16,64,256,1024] [--out bench/results/batch.json]
+Each run is its own process (so that peak RSS is its own), logging on, on a grid fleet
+(consensus law, c = 5 m, spacing 2 m) with one obstacle per 16 robots, on both paths: the
+vectorised fleet (perfect links) and the per-robot path as impaired sweeps run it (links
+at 100 ms and 20 % loss: the cores on the in-memory bus). A figure is the median of
+--repeat runs; `--baseline SRC` runs the same rows with the older code (SRC a checkout of
+it, e.g. `git archive REV zformation | tar -x -C SRC`, on PYTHONPATH), alternating run by
+run with the current code in the same session, and reports the ratio of the medians.
+Usage: python bench/bench_batch.py [--sizes 4,16,64,256,1024] [--per-robot-sizes 4,16,64]
+       [--baseline SRC] [--repeat 3] [--out bench/results/batch.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -18,8 +26,10 @@ from pathlib import Path
 
 from machine import machine_facts
 
+IMPAIRED = '\n[links]\ndelay = "100ms"\nloss = 0.2\n'
 
-def scenario(n: int, duration: float) -> str:
+
+def scenario(n: int, duration: float, impaired: bool = False) -> str:
     cols = int(n ** 0.5 + 0.999)
     obstacles = "".join(
         f'\n[[obstacles]]\ntype = "circle"\n'
@@ -38,51 +48,89 @@ rate = 100.0
 count = {n}
 layout = "grid"
 spacing = 2.0
-{obstacles}
-"""
+{obstacles}{IMPAIRED if impaired else ""}"""
 
 
-def one(n: int, duration: float) -> dict:
+def one(n: int, duration: float, impaired: bool) -> dict:
+    import zformation
     from zformation.config import load_config
     from zformation.sim.batch import run_batch
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.toml"
-        path.write_text(scenario(n, duration))
+        path.write_text(scenario(n, duration, impaired))
         config = load_config(path)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         run_batch(config, Path(tmp) / "run.mcap")
-        elapsed = time.perf_counter() - start
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
         size = (Path(tmp) / "run.mcap").stat().st_size
-    return {"robots": n, "ticks": config.ticks, "seconds": elapsed,
-            "ticks_per_second": config.ticks / elapsed,
-            "real_time_factor": config.scenario.duration / elapsed,
+    return {"ticks": config.ticks, "seconds": elapsed, "cpu_seconds": cpu,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-            "log_mib": size / 2**20}
+            "log_mib": size / 2**20, "package": str(Path(zformation.__file__).parent)}
+
+
+def run(n: int, duration: float, impaired: bool, src: str | None) -> dict:
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join([src, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    argv = [sys.executable, __file__, "--one", str(n), "--duration", str(duration)]
+    return json.loads(subprocess.check_output(argv + (["--impaired"] if impaired else []),
+                                              env=env))
+
+
+def summary(runs: list[dict], duration: float) -> dict:
+    """The medians of the runs (and the runs)."""
+    seconds = statistics.median(r["seconds"] for r in runs)
+    cpu = statistics.median(r["cpu_seconds"] for r in runs)
+    ticks = runs[0]["ticks"]
+    return {"ticks": ticks, "seconds": seconds, "cpu_seconds": cpu,
+            "ticks_per_second": ticks / seconds, "ticks_per_cpu_second": ticks / cpu,
+            "real_time_factor": duration / seconds,
+            "peak_rss_mib": statistics.median(r["peak_rss_mib"] for r in runs),
+            "log_mib": runs[0]["log_mib"], "runs": runs}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", default="4,16,64,256,1024")
+    parser.add_argument("--per-robot-sizes", default="4,16,64")
+    parser.add_argument("--baseline", help="a checkout of the older code to run beside")
+    parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", default="bench/results/batch.json")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--duration", type=float, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--impaired", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        print(json.dumps(one(args.one, args.duration)))
+        print(json.dumps(one(args.one, args.duration, args.impaired)))
         return
+    codes = {"current": None, **({"baseline": args.baseline} if args.baseline else {})}
+    plan = [("vectorised", n, 60.0 if n <= 64 else 20.0 if n <= 256 else 10.0)
+            for n in map(int, args.sizes.split(","))]
+    plan += [("per-robot", n, 60.0 if n <= 4 else 20.0 if n <= 16 else 5.0)
+             for n in map(int, args.per_robot_sizes.split(",")) if args.per_robot_sizes]
+    machine = machine_facts(load_average=os.getloadavg()[0])
     rows = []
-    for n in (int(s) for s in args.sizes.split(",")):
-        duration = 60.0 if n <= 64 else 20.0 if n <= 256 else 10.0
-        runs = [json.loads(subprocess.check_output(
-            [sys.executable, __file__, "--one", str(n), "--duration", str(duration)]))
-            for _ in range(3 if n <= 64 else 1)]
-        best = sorted(runs, key=lambda r: r["seconds"])[len(runs) // 2]  # the median run
-        rows.append(best)
-        print(f"{n:5d} robots: {best['ticks_per_second']:9.0f} ticks/s, "
-              f"{best['real_time_factor']:7.1f}x real time, peak RSS "
-              f"{best['peak_rss_mib']:6.0f} MiB, log {best['log_mib']:.1f} MiB", flush=True)
-    machine = machine_facts()
+    for path, n, duration in plan:
+        runs: dict[str, list[dict]] = {code: [] for code in codes}
+        for _ in range(args.repeat):  # the codes alternate: the machine's load hits both
+            for code, src in codes.items():
+                runs[code].append(run(n, duration, path == "per-robot", src))
+        row = {"path": path, "robots": n, "duration": duration,
+               **{code: summary(r, duration) for code, r in runs.items()}}
+        if args.baseline:
+            row["ratio"] = {"ticks_per_second": row["current"]["ticks_per_second"]
+                            / row["baseline"]["ticks_per_second"],
+                            "ticks_per_cpu_second": row["current"]["ticks_per_cpu_second"]
+                            / row["baseline"]["ticks_per_cpu_second"]}
+        rows.append(row)
+        line = "  ".join(f"{code} {s['ticks_per_second']:8.1f} ticks/s "
+                         f"({s['ticks_per_cpu_second']:8.1f} per CPU s), "
+                         f"RSS {s['peak_rss_mib']:5.0f} MiB"
+                         for code, s in ((c, row[c]) for c in codes))
+        ratio = (f"  ratio {row['ratio']['ticks_per_second']:.2f} "
+                 f"({row['ratio']['ticks_per_cpu_second']:.2f} CPU)" if args.baseline else "")
+        print(f"{path:10s} {n:5d} robots: {line}{ratio}", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
 
