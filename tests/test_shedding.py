@@ -54,9 +54,10 @@ def test_no_rate_cap_and_every_topic_a_size_and_a_priority():
     assert "downsampling" not in rules
     sized = {k for item in rules["low_pass_filter"] for k in item["key_exprs"]}
     assert f"zf/{FLEET}/**" in sized and f"zf/{FLEET}/robot/*/state/**" in sized
-    prioritised = [k for item in rules["qos"]["network"] if item["messages"] == ["put"]
-                   for k in item["key_exprs"]]
-    assert len(prioritised) == len(set(prioritised)) == len(keys.TOPICS)
+    overwrites = {(tuple(item["messages"]), tuple(item["key_exprs"])): item["overwrite"]
+                  for item in rules["qos"]["network"]}
+    assert overwrites == {(("put",), (f"zf/{FLEET}/**",)): {"priority": "data"},
+                          (("query",), (keys.sync_key(FLEET),)): {"priority": "data"}}
 
 
 def test_router_config_is_the_deployed_router_file(zformation_main, monkeypatch):
@@ -155,7 +156,7 @@ def test_the_router_passes_a_burst_of_legitimate_messages_whole(router):
     listener.close()
 
 
-def test_the_router_gives_the_control_loop_priority_over_the_logs(router):
+def test_the_router_puts_every_client_at_the_fleets_priority(router):
     listener = Listener(router)
     with zenoh.open(client(router)) as other:
         time.sleep(0.5)
@@ -163,9 +164,6 @@ def test_the_router_gives_the_control_loop_priority_over_the_logs(router):
             other.put(f"zf/{FLEET}/{leaf}", b"p", priority=zenoh.Priority.REAL_TIME)
         other.put(f"zf/{FLEET}/world/events", b"marker")
         listener.wait_for(f"zf/{FLEET}/world/events")
-    high, low = zenoh.Priority.DATA_HIGH, zenoh.Priority.DATA_LOW
-    assert [p for _, p in listener.of(f"zf/{FLEET}/robot/0/cmd")] == [high]
-    assert [p for _, p in listener.of(f"zf/{FLEET}/robot/0/sense")] == [high]
-    assert [p for _, p in listener.of(f"zf/{FLEET}/world/truth")] == [low]
-    assert [p for _, p in listener.of(f"zf/{FLEET}/robot/0/links")] == [low]
+    for leaf in ("robot/0/cmd", "robot/0/sense", "world/truth", "robot/0/links"):
+        assert [p for _, p in listener.of(f"zf/{FLEET}/{leaf}")] == [zenoh.Priority.DATA]
     listener.close()

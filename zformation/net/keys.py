@@ -34,16 +34,6 @@ TOPICS: dict[str, tuple[str, Callable[[bytes], Any]]] = {
     "start": ("run", RunStart.decode),  # zf/<fleet>/run/start
 }
 
-# The fleet's traffic in two Zenoh priorities: the control loop (and what stops or changes
-# it) before the logs. A node's sync query goes at the lowest of them, behind everything it
-# put before it (Zenoh sends a link's higher priorities first, each in order).
-PRIORITIES: dict[str, str] = {
-    "sense": "data_high", "state": "data_high", "cmd": "data_high", "events": "data_high",
-    "impair": "data_high", "start": "data_high",
-    "truth": "data_low", "links": "data_low", "obstacles": "data_low", "plan": "data_low",
-}
-SYNC_PRIORITY = "data_low"
-
 
 class Topic(NamedTuple):
     """What a key of one of the fleet's topics says: its fleet, its leaf (a key of TOPICS)
@@ -151,12 +141,6 @@ def parse_key(key: str) -> Topic | None:
     if leaf not in TOPICS or TOPICS[leaf][0] != where:
         return None
     return Topic(parts[1], leaf, robot_id)
-
-
-def priority(key: str) -> str:
-    """The Zenoh priority of what is published on `key` ("data" for no topic's key)."""
-    topic = parse_key(key)
-    return "data" if topic is None else PRIORITIES[topic.leaf]
 
 
 def decoder(key: str) -> Callable[[bytes], Any] | None:

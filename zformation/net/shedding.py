@@ -8,14 +8,17 @@ its clients send it (ingress):
   legitimate message of its topic (never under SIZE_FLOOR), the sizes computed from the
   config (its obstacles, its fleet size, its plan), and none on any other fleet key larger
   than the largest of those;
-* ``qos/network``: the priorities of ``keys.PRIORITIES`` (the control loop before the
-  logs), so that a client cannot lift its traffic above the fleet's control.
+* ``qos/network``: every put on a fleet key and every sync query at Zenoh's ``data``
+  priority, whatever its client set, so that a client cannot lift a flood above the
+  fleet's traffic. One priority for all: with the logs below the control loop, a flood
+  at the control loop's priority starved the world's truths of a lockstep run, and the
+  recorder lost one (Zenoh keeps order only within a priority).
 
 No rate cap: Zenoh's ``downsampling`` lets a put through only when 1/cap has passed since
 the last one on its rule, timed as the router reads them, and a node's link delivers what
 it queued meanwhile in one batch, microseconds apart. Tried at 10 kHz on the truth of a
-lockstep run, it dropped ticks 300, 387 and 393 of 400 (the world's low-priority truths
-wait behind its senses, then leave together): it sheds legitimate messages at their
+lockstep run, it dropped ticks 300, 387 and 393 of 400 (the world's truths, at a low
+priority then, waited behind its senses and left together): it sheds legitimate messages at their
 legitimate rate, which a cap must never do.
 """
 
@@ -80,15 +83,10 @@ def interceptors(config: Config) -> dict[str, object]:
     low_pass = [{"id": f"size-{limit}", "flows": ["ingress"], "messages": ["put"],
                  "key_exprs": key_exprs, "size_limit": limit}
                 for limit, key_exprs in sorted(by_limit.items())]
-    by_priority: dict[str, list[str]] = {}
-    for leaf in sorted(keys.TOPICS):
-        by_priority.setdefault(keys.PRIORITIES[leaf], []).append(topic_key(fleet, leaf))
-    qos = [{"id": f"priority-{priority}", "flows": ["ingress"], "messages": ["put"],
-            "key_exprs": key_exprs, "overwrite": {"priority": priority}}
-           for priority, key_exprs in sorted(by_priority.items())]
-    qos.append({"id": "priority-sync", "flows": ["ingress"], "messages": ["query"],
-                "key_exprs": [keys.sync_key(fleet)],
-                "overwrite": {"priority": keys.SYNC_PRIORITY}})
+    qos = [{"id": "priority-puts", "flows": ["ingress"], "messages": ["put"],
+            "key_exprs": [keys.fleet_prefix(fleet)], "overwrite": {"priority": "data"}},
+           {"id": "priority-sync", "flows": ["ingress"], "messages": ["query"],
+            "key_exprs": [keys.sync_key(fleet)], "overwrite": {"priority": "data"}}]
     return {"low_pass_filter": low_pass, "qos": {"network": qos}}
 
 

@@ -20,11 +20,9 @@ import zenoh
 from zformation.config import NetworkConfig
 from zformation.config.endpoints import NetOptions, check_endpoint
 from zformation.errors import ConfigError
-from zformation.net import keys
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
-PRIORITY = {"data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
-            "data_low": zenoh.Priority.DATA_LOW}
+
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 
@@ -175,14 +173,13 @@ class Bus:
         stalls that tick. Not express by default: Zenoh batches what is put on one link
         while its last write is under way (a lockstep world's senses leave in 0.1 ms
         instead of 1.9 ms, a phase group's states travel together), and sends at once
-        otherwise; express: never batched. Its priority is its topic's (keys.PRIORITIES)."""
+        otherwise; express: never batched."""
         pub = self._publishers.get(key)
         if pub is None:
             # block, never drop: the run log must lose nothing
             pub = self._session.declare_publisher(key,
                                                   congestion_control=zenoh.CongestionControl.BLOCK,
                                                   reliability=zenoh.Reliability.RELIABLE,
-                                                  priority=PRIORITY[keys.priority(key)],
                                                   express=express)
             self._publishers[key] = pub
         return pub
@@ -230,10 +227,8 @@ class Bus:
 
     def ask(self, key: str, timeout: float) -> bool:
         """Query `key`; True once a reply came, False if none within `timeout` s. A query
-        travels each link behind what this session published before it (at the lowest
-        priority of the fleet's topics)."""
-        replies = self._session.get(key, timeout=timeout,
-                                    priority=PRIORITY[keys.SYNC_PRIORITY])
+        travels each link behind what this session published before it."""
+        replies = self._session.get(key, timeout=timeout)
         return any(reply.ok is not None for reply in replies)
 
     def fetch(self, key: str, timeout: float) -> list[bytes]:
