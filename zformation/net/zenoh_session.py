@@ -22,7 +22,6 @@ from zformation.config.endpoints import NetOptions, check_endpoint
 from zformation.errors import ConfigError
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
-
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 
