@@ -236,3 +236,18 @@ def test_processes_load_heavy_dependencies_only_when_they_use_them(module, plann
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == ("['shapely']" if heavy else "[]"), out
+
+
+def test_a_robot_with_perfect_links_never_loads_numpy_random():
+    """numpy.random costs a process about 7 MiB: a robot makes its links' Generators on
+    their first draw, so with perfect links it never loads it."""
+    import subprocess
+    import sys
+
+    config = Path(__file__).resolve().parent.parent / "configs" / "paper_fig5.toml"
+    code = ("import sys, zformation.nodes.robot; from zformation.config import load_config; "
+            "from zformation.cores.robot_core import RobotCore; "
+            f"RobotCore(load_config({str(config)!r}), 0); print('numpy.random' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "False", out

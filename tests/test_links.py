@@ -30,7 +30,7 @@ Z = 5.0  # standard errors allowed
 
 def make_link(table: dict, seed: int = 0) -> Link:
     params = parse_links(table).default
-    return Link(params, np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0]))
+    return Link(params, lambda: np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0]))
 
 
 def offer_many(link: Link, n: int, interval: float = 1e-3, payload: bytes = b"msg"):
@@ -342,7 +342,7 @@ BUSY = {
 
 def decisions(seed: int, child: int, n: int = 5_000) -> list:
     params = parse_links(BUSY).default
-    link = Link(params, np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[child]))
+    link = Link(params, lambda: np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[child]))
     distances = np.linspace(0.0, 100.0, n)
     return [link.offer(b"state-message", k * 0.01, distances[k]) for k in range(n)]
 
@@ -357,7 +357,7 @@ def test_perfect_link_fast_path_draws_nothing():
     for params in (LinkParams.perfect(), LinkParams(loss_model="gemodel")):
         rng = np.random.default_rng(1)
         before = rng.bit_generator.state
-        link = Link(params, rng)
+        link = Link(params, lambda rng=rng: rng)
         payload = b"abc"
         for k in range(1000):
             ((at, received),) = link.offer(payload, k * 0.1, distance=1e9)
@@ -365,6 +365,23 @@ def test_perfect_link_fast_path_draws_nothing():
         assert rng.bit_generator.state == before
         assert link.received == 1000 and link.dropped == 0
     assert parse_links(None).is_perfect and LinkParams().is_perfect
+
+
+def test_the_generator_is_made_on_the_first_draw_and_once():
+    made = []
+
+    def make_rng():
+        made.append(1)
+        return np.random.default_rng(3)
+
+    link = Link(LinkParams.perfect(), make_rng)
+    for k in range(100):
+        link.offer(b"abc", k * 0.1)
+    assert made == []  # a perfect link never draws
+    link.set_params(parse_links({"loss": 0.5}).default)
+    for k in range(100):
+        link.offer(b"abc", 10.0 + k * 0.1)
+    assert made == [1] and 0 < link.dropped < 100
 
 
 def test_live_change_keeps_counters_and_clear_makes_it_perfect():

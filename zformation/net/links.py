@@ -6,7 +6,8 @@ duplicate it, lose it, corrupt one bit of it, and when to deliver it (delay with
 "reorder": deliver at once). A message from a robot farther away than the link's range is not
 received at all. Each delivery carries its own time, so jitter reorders messages as in netem;
 `LinkQueue` holds them until they are due. Randomness comes only from the numpy Generator the
-caller passes per link, so equal seeds give equal decisions.
+caller gives per link (made on the link's first draw, so that a process whose links stay
+perfect never loads ``numpy.random``), so equal seeds give equal decisions.
 
 Semantics, with the netem source they follow (Linux ``net/sched/sch_netem.c``: `netem_enqueue`,
 `tabledist`, `loss_gilb_ell`, `loss_4state`; iproute2 ``tc/q_netem.c``, ``netem/*.c``, and
@@ -45,7 +46,10 @@ tc-netem(8)):
 The settings, their defaults and how ``[links]`` gives them: ``zformation/config/links.py``.
 """
 
+from __future__ import annotations
+
 import dataclasses
+import functools
 import heapq
 import math
 from collections.abc import Callable
@@ -114,10 +118,10 @@ def _changed(old: LinkParams, new: LinkParams, keys: tuple[str, ...]) -> bool:
 class Link:
     """One directed link's impairment state machine; `offer` decides each message's fate."""
 
-    def __init__(self, params: LinkParams, rng: np.random.Generator):
+    def __init__(self, params: LinkParams, make_rng: Callable[[], np.random.Generator]):
         self.params = params
         self._perfect = params.is_perfect
-        self._rng = rng
+        self._make_rng = make_rng
         self._delay_rnd = _CorrelatedUniform()
         self._loss_rnd = _CorrelatedUniform()
         self._duplicate_rnd = _CorrelatedUniform()
@@ -131,6 +135,10 @@ class Link:
         self.duplicated = 0
         self.reordered = 0
         self.corrupted = 0
+
+    @functools.cached_property
+    def _rng(self) -> np.random.Generator:
+        return self._make_rng()
 
     def set_params(self, params: LinkParams) -> None:
         """Change the impairments live; counters, RNG and correlation memory are kept.

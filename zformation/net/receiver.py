@@ -8,6 +8,7 @@ in real time.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Set as AbstractSet
@@ -74,8 +75,8 @@ class Receiver:
     def __init__(self, config: Config, robot_id: int):
         self.config, self.id = config, robot_id
         self.links: dict[int, Link] = {
-            j: Link(config.links.for_link(j, robot_id), link_rng(config.scenario.seed, j,
-                                                                  robot_id))
+            j: Link(config.links.for_link(j, robot_id),
+                    functools.partial(link_rng, config.scenario.seed, j, robot_id))
             for j in config.ids if j != robot_id}
         self.perfect = config.links.is_perfect
         self.queue: LinkQueue[tuple[int, bytes, bytes, State]] = LinkQueue()
