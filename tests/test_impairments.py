@@ -31,7 +31,7 @@ from zformation.net.messages import Command, Impair, LinkReport, MessageError, S
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLog, read_run_log
 from zformation.sim.batch import run_batch
-from zformation.sim.sweep import COLUMNS
+from zformation.sim.sweep import METRICS
 
 Z = 5.0  # standard errors allowed in the statistical checks
 STARTUP = 30.0  # s for processes to start and find each other on a loaded machine
@@ -357,25 +357,24 @@ def test_sweep_writes_runs_csv_and_figure(tmp_path):
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "8 runs in" in done.stdout, done.stdout
-    runs = sorted(p.name for p in (out / "runs").iterdir())
-    assert runs == sorted(f"d{d}_l{loss}_{c}_s0.mcap" for d in (0, 200) for loss in (0, 0.5)
-                          for c in ("none", "extrapolate")), runs
-    log = read_run_log(out / "runs" / "d200_l0.5_extrapolate_s0.mcap")
-    assert (log.config["links"]["delay"], log.config["links"]["loss"]) == (0.2, 0.5)
-    assert log.config["control"]["delay_compensation"] == "extrapolate"
     with open(out / "metrics.csv", newline="") as f:
         reader = csv.reader(f)
         header = next(reader)
         rows = [dict(zip(header, row, strict=True)) for row in reader]
-    assert tuple(header) == COLUMNS
+    assert header == ["delay_ms", "loss", "compensation", "seed", *METRICS, "formed", "run"]
     assert len(rows) == 8
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert runs == sorted(f"{r['run']}.{ext}" for r in rows for ext in ("mcap", "json")), runs
     grid = sorted((float(r["delay_ms"]), float(r["loss"]), r["compensation"], r["seed"])
                   for r in rows)
     assert grid == sorted((d, loss, c, "0") for d in (0.0, 200.0) for loss in (0.0, 0.5)
                           for c in ("none", "extrapolate"))
     for r in rows:
-        name = f"d{float(r['delay_ms']):g}_l{float(r['loss']):g}_{r['compensation']}_s{r['seed']}"
-        counted = compute_metrics(read_run_log(out / "runs" / f"{name}.mcap")).collisions
+        log = read_run_log(out / "runs" / f"{r['run']}.mcap")
+        assert log.config["links"]["delay"] == float(r["delay_ms"]) / 1e3
+        assert log.config["links"]["loss"] == float(r["loss"])
+        assert log.config["control"]["delay_compensation"] == r["compensation"]
+        counted = compute_metrics(log).collisions
         assert int(r["collisions"]) == counted, (r, counted)  # what `analyze` counts in its log
         if float(r["delay_ms"]) == 0 and float(r["loss"]) == 0:
             assert r["formed"] == "True" and counted == 0, r  # the clean run is the reference

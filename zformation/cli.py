@@ -125,16 +125,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765)")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on")
 
-    p = sub.add_parser("sweep", help="delay × loss study: batch runs on all cores, CSV, figure")
+    p = sub.add_parser("sweep", help="a study over any config keys: batch runs on all cores "
+                                     "or a Dask cluster, resumable; CSV and figure")
     _config_args(p)
-    p.add_argument("--delay", default="0,50ms,100ms,200ms,400ms,800ms",
-                   help="delays with a unit as in [links] (400ms, 0.4s), comma-separated")
-    p.add_argument("--loss", default="0,0.1,0.3,0.5",
-                   help="loss fractions or percentages (10%%), comma-separated")
-    p.add_argument("--compensation", default="none", help="none,extrapolate")
+    p.add_argument("--grid", dest="axes", action="append", type=lambda t: ("grid", t),
+                   metavar="KEY=V1,V2,...",
+                   help="an axis of the grid (repeatable; the first is the figure's x, the "
+                        "second its curves): any config key, values as --set reads them, "
+                        "comma-separated (links.delay=0,100ms,0.2s), or a TOML array of "
+                        "them ('control.goal=[[8, -3], [9, -4]]'); arrays of tables "
+                        "([[robots]], [[obstacles]]) cannot be swept")
+    p.add_argument("--delay", dest="axes", action="append", type=lambda t: ("delay", t),
+                   help="shorthand for links.delay, column delay_ms: delays with a unit as in "
+                        "[links] (400ms, 0.4s), comma-separated")
+    p.add_argument("--loss", dest="axes", action="append", type=lambda t: ("loss", t),
+                   help="shorthand for links.loss: fractions or percentages (10%%)")
+    p.add_argument("--compensation", dest="axes", action="append",
+                   type=lambda t: ("compensation", t),
+                   help="shorthand for control.delay_compensation: none,extrapolate")
     p.add_argument("--seeds", type=int, default=1, help="seeds per grid point")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", required=True,
+                   help="output directory (with --dask: a path every worker can write)")
+    p.add_argument("--metric", default="shape_distortion",
+                   help="the metric the figure plots (a column of metrics.csv; "
+                        "comma-separated: a panel each)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    p.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                   help="fail a run that takes longer")
+    p.add_argument("--dask", default=None, metavar="ADDRESS",
+                   help="run on a Dask distributed scheduler, e.g. tcp://host:8786 (needs "
+                        "pip install 'zformation[dask]')")
 
     p = sub.add_parser("impair", help="change link impairments of a running fleet, live")
     p.add_argument("--fleet", required=True, help="the fleet name (scenario.name)")
@@ -447,25 +467,76 @@ def _losses(text: str) -> list[float]:
                               "--loss") for item in _items(text, "--loss")]
 
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    from zformation.analysis.plots import plot_sweep
-    from zformation.sim.sweep import run_sweep
+SWEEP_DEFAULTS = [("delay", "0,50ms,100ms,200ms,400ms,800ms"), ("loss", "0,0.1,0.3,0.5"),
+                  ("compensation", "none")]
 
-    delays = _delays_ms(args.delay)
-    losses = _losses(args.loss)
-    comps = [c.strip() for c in args.compensation.split(",") if c.strip()]
-    if not comps or any(c not in ("none", "extrapolate") for c in comps):
-        raise ConfigError("--compensation", "must be none and/or extrapolate")
-    if args.seeds < 1:
-        raise ConfigError("--seeds", "must be at least 1")
+
+def _sweep_axes(given: list[tuple[str, str]] | None) -> list[Any]:
+    """The grid's axes in the order given; the delay × loss study when none is."""
+    from zformation.sim.grid import Axis, parse_axis
+
+    axes = []
+    for kind, text in given or SWEEP_DEFAULTS:
+        if kind == "grid":
+            axes.append(parse_axis(text))
+        elif kind == "delay":
+            delays = _delays_ms(text)
+            axes.append(Axis("delay_ms", "links.delay", tuple(repr(d / 1e3) for d in delays),
+                             tuple(delays)))
+        elif kind == "loss":
+            losses = _losses(text)
+            axes.append(Axis("loss", "links.loss", tuple(map(repr, losses)), tuple(losses)))
+        else:
+            comps = tuple(c.strip() for c in text.split(",") if c.strip())
+            if not comps or any(c not in ("none", "extrapolate") for c in comps):
+                raise ConfigError("--compensation", "must be none and/or extrapolate")
+            axes.append(Axis("compensation", "control.delay_compensation", comps, comps))
+    return axes
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import functools
+    import shlex
+
+    from zformation.analysis.plots import plot_sweep
+    from zformation.sim.grid import build_grid
+    from zformation.sim.sweep import CODE, METRICS, SweepError, done_record, run_local, run_sweep
+
+    axes = _sweep_axes(args.axes)
+    metrics = [m.strip() for m in args.metric.split(",") if m.strip()]
+    if not metrics or any(m not in METRICS for m in metrics):
+        raise ConfigError("--metric", f"must be one or more of {', '.join(METRICS)}, "
+                                      f"got {args.metric!r}")
+    if args.timeout is not None and args.timeout <= 0:
+        raise ConfigError("--timeout", f"must be positive, got {args.timeout:g}")
+    points = build_grid(args.config, args.overrides, axes, args.seeds, CODE)
+    if args.dask:
+        from zformation.sim.cluster import run_on_dask
+
+        execute = functools.partial(run_on_dask, args.dask, timeout=args.timeout)
+    else:
+        execute = functools.partial(run_local, workers=args.workers, timeout=args.timeout)
     out = Path(args.out)
     started = time.monotonic()
-    rows = run_sweep(args.config, args.overrides, delays, losses, comps, args.seeds, out,
-                     args.workers)
-    figure = plot_sweep(rows, out / "sweep.png",
+
+    def say(line: str) -> None:
+        print(f"zformation sweep: {line}", file=sys.stderr, flush=True)
+
+    try:
+        rows, ran = run_sweep(points, out, execute, say)
+    except KeyboardInterrupt:
+        done = len({p.run for p in points if done_record(out, p.run) is not None})
+        say(f"interrupted: {done} of {len({p.run for p in points})} runs done (in {out}/runs); "
+            f"to resume, run the same command: zformation {shlex.join(args.argv)}")
+        return 130
+    except SweepError as exc:
+        say(f"error: {exc}")
+        return 1
+    figure = plot_sweep(rows, [a.column for a in axes], metrics, out / "sweep.png",
                         f"{Path(args.config).stem}: {args.seeds} seed(s) per point")
-    print(f"{len(rows)} runs in {time.monotonic() - started:.0f} s: {out / 'metrics.csv'}, "
-          f"{figure}")
+    total = len({p.run for p in points})
+    print(f"{ran} runs in {time.monotonic() - started:.0f} s ({total - ran} of {total} done "
+          f"before): {out / 'metrics.csv'}, {figure}")
     return 0
 
 
@@ -553,6 +624,7 @@ COMMANDS = {"sim": cmd_sim, "analyze": cmd_analyze, "plot": cmd_plot, "world": c
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     status.set_enabled(args.command != "analyze" and getattr(args, "json", False))
     try:
         return COMMANDS[args.command](args)

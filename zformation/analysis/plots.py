@@ -105,38 +105,54 @@ def _draw_shape(ax: Axes, xy: np.ndarray, pairs: np.ndarray) -> None:
                 alpha=0.6)
 
 
-SWEEP_PANELS = (("shape_distortion", "shape distortion [m]"),
-                ("convergence_time", "convergence time [s] (±5 %)"),
-                ("min_inter_robot_distance", "min inter-robot distance [m]"),
-                ("collisions", "collisions"),
-                ("barycenter_error", "barycentre error at the end [m]"))
+SWEEP_LABELS = {"shape_distortion": "shape distortion [m]",
+                "template_error": "largest template pair error [m]",
+                "convergence_time": "convergence time [s] (±5 %)",
+                "time_to_goal": "time to goal [s]",
+                "min_inter_robot_distance": "min inter-robot distance [m]",
+                "min_obstacle_clearance": "min obstacle clearance [m]",
+                "collisions": "collisions",
+                "barycenter_error": "barycentre error at the end [m]"}
+LINE_STYLES = ("o-", "s--", "^:", "D-.")
 
 
-def plot_sweep(rows: list[dict], out: str | Path, title: str) -> Path:
-    """The sweep's metrics against delay: one colour per loss, dashed with compensation.
+def _axis_value(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
-    Each point is the mean over seeds; a run that never converged counts at its duration."""
-    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
-    losses = sorted({r["loss"] for r in rows})
-    comps = sorted({r["compensation"] for r in rows}, key=lambda c: c != "none")
-    colours = plt.cm.viridis(np.linspace(0.0, 0.85, len(losses)))
-    horizon = max((r["convergence_time"] or 0.0) for r in rows) or 1.0
-    for ax, (key, label) in zip(axes.flat, SWEEP_PANELS, strict=False):
-        for colour, loss in zip(colours, losses, strict=True):
-            for comp in comps:
-                sel = [r for r in rows if r["loss"] == loss and r["compensation"] == comp]
-                delays = sorted({r["delay_ms"] for r in sel})
-                means = [np.mean([horizon if r[key] is None or r[key] == "" else float(r[key])
-                                  for r in sel if r["delay_ms"] == d]) for d in delays]
-                ax.plot(delays, means, "o-" if comp == "none" else "s--", color=colour,
-                        lw=1.4, ms=4, label=f"loss {loss:.0%}, {comp}")
-        ax.set_xlabel("delay on every robot link [ms]")
-        ax.set_ylabel(label)
+
+def plot_sweep(rows: list[dict], keys: list[str], metrics: list[str], out: str | Path,
+               title: str) -> Path:
+    """Each metric (a panel) against the sweep's first key: one colour per value of the
+    second, one line style per value of the rest. A point is the mean over seeds; a run
+    with no value (never converged, never at the goal) counts at the largest one seen."""
+    fig, axes = plt.subplots(1, len(metrics), figsize=(6.4 * len(metrics), 4.6), squeeze=False)
+    first, rest = (keys[0], keys[1:]) if keys else ("seed", [])
+    xs = list(dict.fromkeys(r[first] for r in rows))
+    numeric = all(isinstance(x, int | float) and not isinstance(x, bool) for x in xs)
+    where = {x: (x if numeric else k) for k, x in enumerate(xs)}
+    curves = list(dict.fromkeys(tuple(r[k] for k in rest) for r in rows))
+    seconds = list(dict.fromkeys(c[:1] for c in curves))
+    colour_of = dict(zip(seconds, plt.cm.viridis(np.linspace(0.0, 0.85, len(seconds))),
+                         strict=True))
+    style_of = {v: LINE_STYLES[k % len(LINE_STYLES)]
+                for k, v in enumerate(dict.fromkeys(c[1:] for c in curves))}
+    for ax, metric in zip(axes.flat, metrics, strict=True):
+        horizon = max((float(r[metric]) for r in rows if r[metric] is not None), default=0.0)
+        for curve in curves:
+            sel = [r for r in rows if tuple(r[k] for k in rest) == curve]
+            x = sorted({r[first] for r in sel}, key=lambda v: where[v])
+            y = [np.mean([horizon if r[metric] is None else float(r[metric])
+                          for r in sel if r[first] == v]) for v in x]
+            label = ", ".join(f"{k} {_axis_value(v)}" for k, v in zip(rest, curve, strict=True))
+            ax.plot([where[v] for v in x], y, style_of[curve[1:]], color=colour_of[curve[:1]],
+                    lw=1.4, ms=4, label=label or None)
+        if not numeric:
+            ax.set_xticks(range(len(xs)), [_axis_value(x) for x in xs])
+        ax.set_xlabel(first)
+        ax.set_ylabel(SWEEP_LABELS.get(metric, metric))
         ax.grid(alpha=0.3)
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    axes.flat[-1].axis("off")
-    axes.flat[-1].legend(handles, labels, loc="center", fontsize=9,
-                         title="mean over seeds; ○ no compensation, □ extrapolate")
+    if rest:
+        axes.flat[-1].legend(fontsize=8, title="mean over seeds")
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, out)

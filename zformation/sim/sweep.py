@@ -1,89 +1,190 @@
-"""`zformation sweep`: the delay/loss study the paper leaves open, as batch runs on all cores.
+"""`zformation sweep`: batch runs over a grid of any config keys, resumable, on all cores.
 
-Each grid point (delay, loss, compensation, seed) is one batch run with every robot link
-impaired the same way; its run log goes to DIR/runs/, its metrics to DIR/metrics.csv, and
-the figure DIR/sweep.png plots them against delay, one curve per loss level.
+Each run writes DIR/runs/<run>.mcap and then DIR/runs/<run>.json (its metrics), both by
+an atomic rename, <run> being the hash of its resolved config and the code's version
+(sim/grid.py). A run whose JSON is there is done: a sweep started again skips it, and
+redoes a run a crash or Ctrl-C left half-written. metrics.csv is written from the JSON
+files once every run is done, so it is the same however many times the sweep stopped.
 """
 
 from __future__ import annotations
 
 import csv
-import itertools
+import json
+import math
+import multiprocessing
 import os
+import signal
+import socket
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+import time
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
+from zformation import __version__
 from zformation.analysis.metrics import compute_metrics
-from zformation.config import load_config
+from zformation.config import config_from_json
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
+from zformation.sim.grid import Point, source_version, toml_value
 
-COLUMNS = ("delay_ms", "loss", "compensation", "seed", "shape_distortion", "convergence_time",
-           "min_inter_robot_distance", "collisions", "barycenter_error", "formed")
-FORMED_BAND = 0.1  # m: a run "formed" if its final sides are this close to the clean run's
+CODE = source_version(__version__)
+METRICS = ("shape_distortion", "template_error", "convergence_time", "time_to_goal",
+           "min_inter_robot_distance", "min_obstacle_clearance", "collisions",
+           "barycenter_error")
+FORMED_BAND = 0.1  # m: a run "formed" if its final sides are this close to its twin's
 
-
-@dataclass(frozen=True)
-class Point:
-    delay_ms: float
-    loss: float
-    compensation: str
-    seed: int
-
-    @property
-    def name(self) -> str:
-        return f"d{self.delay_ms:g}_l{self.loss:g}_{self.compensation}_s{self.seed}"
-
-    def overrides(self, base_seed: int) -> list[str]:
-        return [f"links.delay={self.delay_ms / 1000.0!r}", f"links.loss={self.loss!r}",
-                f"control.delay_compensation={self.compensation}",
-                f"scenario.seed={base_seed + self.seed}"]
+Task = tuple[str, str, tuple[str, ...], str]  # run, config JSON, overrides, out dir
+Outcome = tuple[str, dict[str, Any] | None, str | None]  # run, record or None, error or None
+Execute = Callable[[list[Task]], Iterator[Outcome]]
 
 
-def _run(config_path: str, extra: list[str], point: Point, out_dir: str,
-         base_seed: int) -> dict:
-    config = load_config(config_path, [*extra, *point.overrides(base_seed)])
-    path = Path(out_dir) / "runs" / f"{point.name}.mcap"
-    run_batch(config, path)
-    m = compute_metrics(read_run_log(path))
-    return {"delay_ms": point.delay_ms, "loss": point.loss, "compensation": point.compensation,
-            "seed": point.seed, "shape_distortion": m.shape_distortion,
-            "convergence_time": m.convergence_time,
-            "min_inter_robot_distance": m.min_inter_robot_distance,
-            "collisions": m.collisions, "barycenter_error": m.barycenter_error,
-            "final": sorted(m.final_distances.values())}
+class SweepError(Exception):
+    """A sweep that could not finish: runs failed, or a worker could not write --out."""
 
 
-def run_sweep(config_path: str, overrides: list[str], delays_ms: list[float],
-              losses: list[float], compensations: list[str], seeds: int, out_dir: Path,
-              workers: int | None = None) -> list[dict]:
-    base = load_config(config_path, overrides)  # validates once, before any run
-    points = [Point(d, loss, c, s) for d, loss, c, s in
-              itertools.product(delays_ms, losses, compensations, range(seeds))]
+def _write_atomically(path: Path, text: str) -> None:
+    part = path.with_name(f"{path.name}.{socket.gethostname()}-{os.getpid()}.part")
+    part.write_text(text, encoding="utf-8")
+    os.replace(part, path)
+
+
+def run_point(run: str, config_json: str, overrides: tuple[str, ...], out_dir: str) -> dict:
+    """One grid point: its log to runs/<run>.mcap, then its result to runs/<run>.json."""
+    runs = Path(out_dir) / "runs"
+    host = socket.gethostname()
+    part = runs / f"{run}.{host}-{os.getpid()}.partial.mcap"
+    try:
+        runs.mkdir(parents=True, exist_ok=True)
+        part.touch()
+    except OSError as exc:
+        raise SweepError(f"{host} cannot write the sweep's directory {runs} ({exc}): --out "
+                         f"must be a path every worker can write") from None
+    started = time.perf_counter()
+    run_batch(config_from_json(config_json), part)
+    m = compute_metrics(read_run_log(part))
+    os.replace(part, runs / f"{run}.mcap")
+    record = {"run": run, "code": CODE, "overrides": list(overrides),
+              "metrics": {k: getattr(m, k) for k in METRICS},
+              "final": sorted(m.final_distances.values()), "duration": m.duration,
+              "host": host, "seconds": round(time.perf_counter() - started, 3)}
+    _write_atomically(runs / f"{run}.json", json.dumps(record, indent=1) + "\n")
+    return record
+
+
+def done_record(out_dir: Path, run: str) -> dict | None:
+    """The result of a finished run, or None (never run, or half-written)."""
+    try:
+        record = json.loads((out_dir / "runs" / f"{run}.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    ok = record.get("run") == run and (out_dir / "runs" / f"{run}.mcap").exists()
+    return record if ok else None
+
+
+class _Timeout(Exception):
+    pass
+
+
+def _alarm(signum: int, frame: object) -> None:
+    raise _Timeout
+
+
+def _start_worker() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep's process stops its workers
+    signal.signal(signal.SIGALRM, _alarm)
+
+
+def _pool_task(args: tuple[Task, float | None]) -> Outcome:
+    (run, config_json, overrides, out_dir), timeout = args
+    if timeout:
+        signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        return run, run_point(run, config_json, overrides, out_dir), None
+    except _Timeout:
+        return run, None, f"timed out after {timeout:g} s"
+    except Exception as exc:  # one failed run must not stop the others
+        return run, None, f"{type(exc).__name__}: {exc}"
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+
+
+def run_local(tasks: list[Task], workers: int | None = None,
+              timeout: float | None = None) -> Iterator[Outcome]:
+    """The runs on this machine's cores; leaving early (Ctrl-C) terminates the workers."""
+    pool = multiprocessing.Pool(workers or os.cpu_count(), initializer=_start_worker)
+    try:
+        yield from pool.imap_unordered(_pool_task, [(t, timeout) for t in tasks])
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def run_sweep(points: list[Point], out_dir: Path, execute: Execute,
+              say: Callable[[str], None]) -> tuple[list[dict], int]:
+    """Run the points not done yet (skipping the others) and write metrics.csv; returns
+    the rows and how many runs were made. KeyboardInterrupt stops the runs on the way."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    rows: list[dict] = []
-    with ProcessPoolExecutor(max_workers=workers or os.cpu_count()) as pool:
-        futures = [pool.submit(_run, config_path, overrides, p, str(out_dir),
-                               base.scenario.seed) for p in points]
-        with tqdm(total=len(points), unit="run", file=sys.stderr,
-                  disable=not sys.stderr.isatty()) as progress:
-            for future in as_completed(futures):
-                rows.append(future.result())
-                progress.update()
-    rows.sort(key=lambda r: (r["compensation"], r["loss"], r["delay_ms"], r["seed"]))
-    reference = next((r["final"] for r in rows if r["delay_ms"] == 0 and r["loss"] == 0), None)
-    for r in rows:
-        final = r.pop("final")
-        r["formed"] = (reference is not None and len(final) == len(reference)
-                       and max(abs(a - b) for a, b in zip(final, reference, strict=True))
-                       <= FORMED_BAND)
-    with open(out_dir / "metrics.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    records = {p.run: r for p in points if (r := done_record(out_dir, p.run)) is not None}
+    tasks = list({p.run: (p.run, p.config_json, p.overrides, str(out_dir))
+                  for p in points if p.run not in records}.values())
+    total = len({p.run for p in points})
+    say(f"{total} runs: {len(records)} done before, {len(tasks)} to run")
+    failed = []
+    with tqdm(total=total, initial=len(records), unit="run", file=sys.stderr,
+              disable=not sys.stderr.isatty()) as progress:
+        for run, record, error in execute(tasks):
+            if record is None:
+                failed.append(f"run {run} failed: {error}")
+            elif record.get("code") != CODE:
+                raise SweepError(f"run {run} ran code {record.get('code')}, this sweep has "
+                                 f"{CODE}: install the same zformation everywhere")
+            else:
+                records[run] = record
+            progress.update()
+    if failed:
+        for line in failed:
+            say(line)
+        raise SweepError(f"{len(failed)} of {total} runs failed (above); run the sweep "
+                         f"again to retry them")
+    rows = _rows(points, records)
+    write_csv(rows, out_dir / "metrics.csv")
+    return rows, len(tasks)
+
+
+def _formed(final: list[float], twin: list[float] | None) -> bool | None:
+    if twin is None:
+        return None
+    return len(final) == len(twin) and all(abs(a - b) <= FORMED_BAND
+                                           for a, b in zip(final, twin, strict=True))
+
+
+def _rows(points: list[Point], records: dict[str, dict]) -> list[dict]:
+    """One row per point, in grid order; `formed` against the twin with perfect links."""
+    twins = {p.twin: records[p.run]["final"] for p in points if p.unimpaired}
+    rows = []
+    for p in points:
+        r = records[p.run]
+        rows.append({**p.cells, "seed": p.seed, **r["metrics"],
+                     "formed": _formed(r["final"], twins.get(p.twin)), "run": p.run})
     return rows
 
+
+def _cell(value: Any) -> Any:
+    if isinstance(value, list | dict):
+        return toml_value(value)
+    if isinstance(value, float) and math.isinf(value):
+        return "inf" if value > 0 else "-inf"
+    return "" if value is None else value
+
+
+def write_csv(rows: Iterable[dict], path: Path) -> None:
+    rows = list(rows)
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows({k: _cell(v) for k, v in r.items()} for r in rows)
