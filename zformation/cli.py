@@ -511,7 +511,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise ConfigError("--timeout", f"must be positive, got {args.timeout:g}")
     points = build_grid(args.config, args.overrides, axes, args.seeds, CODE)
     if args.dask:
-        from zformation.sim.cluster import run_on_dask
+        try:
+            from zformation.sim.cluster import run_on_dask
+        except ImportError as exc:
+            raise ConfigError("--dask", f"needs the dask extra: pip install "
+                                        f"'zformation[dask]' ({exc})") from None
 
         execute = functools.partial(run_on_dask, args.dask, timeout=args.timeout)
     else:

@@ -126,6 +126,8 @@ def plot_sweep(rows: list[dict], keys: list[str], metrics: list[str], out: str |
     second, one line style per value of the rest. A point is the mean over seeds; a run
     with no value (never converged, never at the goal) counts at the largest one seen."""
     fig, axes = plt.subplots(1, len(metrics), figsize=(6.4 * len(metrics), 4.6), squeeze=False)
+    rows = [{k: str(v) if isinstance(v, list | dict) else v for k, v in r.items()}
+            for r in rows]  # list values (control.goal) as their text
     first, rest = (keys[0], keys[1:]) if keys else ("seed", [])
     xs = list(dict.fromkeys(r[first] for r in rows))
     numeric = all(isinstance(x, int | float) and not isinstance(x, bool) for x in xs)

@@ -9,7 +9,9 @@ files once every run is done, so it is the same however many times the sweep sto
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
 import json
 import math
 import multiprocessing
@@ -18,7 +20,9 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -35,11 +39,12 @@ CODE = source_version(__version__)
 METRICS = ("shape_distortion", "template_error", "convergence_time", "time_to_goal",
            "min_inter_robot_distance", "min_obstacle_clearance", "collisions",
            "barycenter_error")
+PR_SET_PDEATHSIG = 1  # prctl(2)
 FORMED_BAND = 0.1  # m: a run "formed" if its final sides are this close to its twin's
 
 Task = tuple[str, str, tuple[str, ...], str]  # run, config JSON, overrides, out dir
 Outcome = tuple[str, dict[str, Any] | None, str | None]  # run, record or None, error or None
-Execute = Callable[[list[Task]], Iterator[Outcome]]
+Execute = Callable[[list[Task]], Generator[Outcome, None, None]]
 
 
 class SweepError(Exception):
@@ -64,15 +69,29 @@ def run_point(run: str, config_json: str, overrides: tuple[str, ...], out_dir: s
         raise SweepError(f"{host} cannot write the sweep's directory {runs} ({exc}): --out "
                          f"must be a path every worker can write") from None
     started = time.perf_counter()
-    run_batch(config_from_json(config_json), part)
-    m = compute_metrics(read_run_log(part))
-    os.replace(part, runs / f"{run}.mcap")
+    try:
+        run_batch(config_from_json(config_json), part)
+        m = compute_metrics(read_run_log(part))
+        os.replace(part, runs / f"{run}.mcap")
+    finally:
+        part.unlink(missing_ok=True)  # a failed, timed-out or stopped run leaves no part
     record = {"run": run, "code": CODE, "overrides": list(overrides),
               "metrics": {k: getattr(m, k) for k in METRICS},
               "final": sorted(m.final_distances.values()), "duration": m.duration,
               "host": host, "seconds": round(time.perf_counter() - started, 3)}
     _write_atomically(runs / f"{run}.json", json.dumps(record, indent=1) + "\n")
     return record
+
+
+def run_point_main() -> None:
+    """A child process's run (sim/cluster.py): the task as JSON on stdin, the run's record
+    as JSON on stdout, a failure as its last line on stderr and exit status 1."""
+    run, config_json, overrides, out_dir = json.loads(sys.stdin.read())
+    try:
+        record = run_point(run, config_json, tuple(overrides), out_dir)
+    except SweepError as exc:
+        sys.exit(str(exc))
+    sys.stdout.write(json.dumps(record))
 
 
 def done_record(out_dir: Path, run: str) -> dict | None:
@@ -93,9 +112,20 @@ def _alarm(signum: int, frame: object) -> None:
     raise _Timeout
 
 
+class _Stopped(SystemExit):
+    """SIGTERM in a worker: a run under way cleans up (run_point), an idle worker exits."""
+
+
+def _stopped(signum: int, frame: object) -> None:
+    raise _Stopped(1)
+
+
 def _start_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep's process stops its workers
+    signal.signal(signal.SIGTERM, _stopped)
     signal.signal(signal.SIGALRM, _alarm)
+    if sys.platform == "linux":  # SIGTERM when the sweep's process dies (killed, crashed)
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def _pool_task(args: tuple[Task, float | None]) -> Outcome:
@@ -106,6 +136,8 @@ def _pool_task(args: tuple[Task, float | None]) -> Outcome:
         return run, run_point(run, config_json, overrides, out_dir), None
     except _Timeout:
         return run, None, f"timed out after {timeout:g} s"
+    except _Stopped:
+        os._exit(1)  # not back to the pool's loop, which would take the next run
     except Exception as exc:  # one failed run must not stop the others
         return run, None, f"{type(exc).__name__}: {exc}"
     finally:
@@ -113,15 +145,21 @@ def _pool_task(args: tuple[Task, float | None]) -> Outcome:
 
 
 def run_local(tasks: list[Task], workers: int | None = None,
-              timeout: float | None = None) -> Iterator[Outcome]:
-    """The runs on this machine's cores; leaving early (Ctrl-C) terminates the workers."""
-    pool = multiprocessing.Pool(workers or os.cpu_count(), initializer=_start_worker)
+              timeout: float | None = None) -> Generator[Outcome, None, None]:
+    """The runs on this machine's cores; leaving early (Ctrl-C) stops the workers."""
+    pool = ProcessPoolExecutor(workers or os.cpu_count(), initializer=_start_worker)
     try:
-        yield from pool.imap_unordered(_pool_task, [(t, timeout) for t in tasks])
-        pool.close()
+        futures = {pool.submit(_pool_task, (t, timeout)): t[0] for t in tasks}
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except BrokenProcessPool as exc:  # a worker died (killed, out of memory)
+                yield futures[future], None, f"its worker died ({exc})"
     finally:
-        pool.terminate()
-        pool.join()
+        pool.shutdown(wait=False, cancel_futures=True)
+        for child in multiprocessing.active_children():  # the pool's workers
+            child.terminate()
+        pool.shutdown(wait=True)
 
 
 def run_sweep(points: list[Point], out_dir: Path, execute: Execute,
@@ -135,9 +173,10 @@ def run_sweep(points: list[Point], out_dir: Path, execute: Execute,
     total = len({p.run for p in points})
     say(f"{total} runs: {len(records)} done before, {len(tasks)} to run")
     failed = []
-    with tqdm(total=total, initial=len(records), unit="run", file=sys.stderr,
-              disable=not sys.stderr.isatty()) as progress:
-        for run, record, error in execute(tasks):
+    with contextlib.closing(execute(tasks)) as outcomes, tqdm(
+            total=total, initial=len(records), unit="run", file=sys.stderr,
+            disable=not sys.stderr.isatty()) as progress:
+        for run, record, error in outcomes:
             if record is None:
                 failed.append(f"run {run} failed: {error}")
             elif record.get("code") != CODE:
@@ -151,6 +190,7 @@ def run_sweep(points: list[Point], out_dir: Path, execute: Execute,
             say(line)
         raise SweepError(f"{len(failed)} of {total} runs failed (above); run the sweep "
                          f"again to retry them")
+    records = {run: done_record(out_dir, run) or records[run] for run in records}  # as read
     rows = _rows(points, records)
     write_csv(rows, out_dir / "metrics.csv")
     return rows, len(tasks)
