@@ -133,7 +133,7 @@ def test_toml_value_writes_back_what_toml_reads(text):
 
 # -- resuming -------------------------------------------------------------------------------
 RESUME_GRID = ["--grid", "control.kp=0.1,0.2,0.3", "--grid", "links.delay=0,100ms",
-               "--set", "scenario.duration=6", "--set", "scenario.settle_time=1",
+               "--set", "scenario.duration=3", "--set", "scenario.settle_time=1",
                "--workers", "1"]
 
 
@@ -192,7 +192,8 @@ def test_a_killed_sweep_resumes_to_the_same_metrics(processes, tmp_path):
 # -- on a Dask cluster ----------------------------------------------------------------------
 @pytest.mark.slow
 def test_a_sweep_on_a_dask_cluster_equals_the_local_one(processes, tmp_path):
-    """A real scheduler and two workers on loopback; the runs' results, bit for bit."""
+    """A real scheduler and two workers on loopback, one of them killed once a run is
+    done (its run under way goes to the other); the runs' results, bit for bit."""
     port = pick_free_port()
     address = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "dask"]
@@ -208,6 +209,8 @@ def test_a_sweep_on_a_dask_cluster_equals_the_local_one(processes, tmp_path):
     grid = [*SHORT, "--grid", "links.delay=0,100ms", "--grid", "control.kp=0.1,0.3"]
     remote = processes.start(zf("sweep", FIG5, *grid, "--dask", address,
                                 "--out", tmp_path / "remote"), "sweep --dask", cwd=tmp_path)
+    wait_for_runs(tmp_path / "remote", 1)
+    workers[0].popen.kill()
     assert remote.wait(180) == 0, remote.text()
     local = processes.start(zf("sweep", FIG5, *grid, "--workers", "2",
                                "--out", tmp_path / "local"), "sweep", cwd=tmp_path)
