@@ -112,6 +112,7 @@ def test_list_values_the_fleet_size_and_no_twin(zformation_main, tmp_path):
     (["--grid", "scenario.seed=1,2", "--seeds", "2"], "--seeds"),
     (["--grid", "control.kp"], "--grid: needs SECTION.KEY=V1,V2"),
     (["--grid", "control.kp=0.1", "--metric", "speed"], "--metric"),
+    (["--grid", "control.kp=0.1", "--workers", "0"], "--workers"),
 ])
 def test_a_bad_grid_is_one_line_status_2_and_nothing_run(zformation_main, tmp_path, args,
                                                          message):

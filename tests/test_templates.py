@@ -27,7 +27,7 @@ SCENARIOS = sorted(p.stem for p in CONFIGS.glob("*.toml")
 # fleet, square_fig5 with its waypoint, square_corridor), hexagon7, grid16 and ros2_fig5;
 # test_every_template_puts_neighbours_spacing_apart checks the circle, wedge and grid
 # templates in this process.
-LONG = {"circle16", "grid9_field", "waypoints", "wedge_polygon"}
+LONG = {"circle16", "fleet_grid", "grid9_field", "waypoints", "wedge_polygon"}
 
 
 def params(names: list[str]) -> list:

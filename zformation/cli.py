@@ -507,6 +507,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not metrics or any(m not in METRICS for m in metrics):
         raise ConfigError("--metric", f"must be one or more of {', '.join(METRICS)}, "
                                       f"got {args.metric!r}")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers", f"must be at least 1, got {args.workers}")
     if args.timeout is not None and args.timeout <= 0:
         raise ConfigError("--timeout", f"must be positive, got {args.timeout:g}")
     points = build_grid(args.config, args.overrides, axes, args.seeds, CODE)

@@ -125,7 +125,11 @@ def plot_sweep(rows: list[dict], keys: list[str], metrics: list[str], out: str |
     """Each metric (a panel) against the sweep's first key: one colour per value of the
     second, one line style per value of the rest. A point is the mean over seeds; a run
     with no value (never converged, never at the goal) counts at the largest one seen."""
-    fig, axes = plt.subplots(1, len(metrics), figsize=(6.4 * len(metrics), 4.6), squeeze=False)
+    cols = min(3, len(metrics))
+    nrows = -(-len(metrics) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(6.4 * cols, 4.6 * nrows), squeeze=False)
+    for ax in axes.flat[len(metrics):]:
+        ax.axis("off")
     rows = [{k: str(v) if isinstance(v, list | dict) else v for k, v in r.items()}
             for r in rows]  # list values (control.goal) as their text
     first, rest = (keys[0], keys[1:]) if keys else ("seed", [])
@@ -138,7 +142,7 @@ def plot_sweep(rows: list[dict], keys: list[str], metrics: list[str], out: str |
                          strict=True))
     style_of = {v: LINE_STYLES[k % len(LINE_STYLES)]
                 for k, v in enumerate(dict.fromkeys(c[1:] for c in curves))}
-    for ax, metric in zip(axes.flat, metrics, strict=True):
+    for ax, metric in zip(axes.flat, metrics, strict=False):
         horizon = max((float(r[metric]) for r in rows if r[metric] is not None), default=0.0)
         for curve in curves:
             sel = [r for r in rows if tuple(r[k] for k in rest) == curve]
@@ -154,7 +158,7 @@ def plot_sweep(rows: list[dict], keys: list[str], metrics: list[str], out: str |
         ax.set_ylabel(SWEEP_LABELS.get(metric, metric))
         ax.grid(alpha=0.3)
     if rest:
-        axes.flat[-1].legend(fontsize=8, title="mean over seeds")
+        axes.flat[len(metrics) - 1].legend(fontsize=8, title="mean over seeds")
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, out)
