@@ -136,14 +136,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "them ('control.goal=[[8, -3], [9, -4]]'); arrays of tables "
                         "([[robots]], [[obstacles]]) cannot be swept")
     p.add_argument("--delay", dest="axes", action="append", type=lambda t: ("delay", t),
-                   help="shorthand for links.delay, column delay_ms: delays with a unit as in "
-                        "[links] (400ms, 0.4s), comma-separated")
+                   metavar="DELAYS",
+                   help="shorthand for links.delay, column delay_ms: delays with a unit as "
+                        "in [links] (400ms, 0.4s), comma-separated")
     p.add_argument("--loss", dest="axes", action="append", type=lambda t: ("loss", t),
-                   help="shorthand for links.loss: fractions or percentages (10%%)")
+                   metavar="LOSSES",
+                   help="shorthand for links.loss: fractions or percentages (10%%); with no "
+                        "axis at all, the delay × loss study: --delay "
+                        "0,50ms,100ms,200ms,400ms,800ms --loss 0,0.1,0.3,0.5")
     p.add_argument("--compensation", dest="axes", action="append",
-                   type=lambda t: ("compensation", t),
+                   type=lambda t: ("compensation", t), metavar="MODES",
                    help="shorthand for control.delay_compensation: none,extrapolate")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per grid point")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="seeds per grid point (scenario.seed + 0 ... N-1)")
     p.add_argument("--out", required=True,
                    help="output directory (with --dask: a path every worker can write)")
     p.add_argument("--metric", default="shape_distortion",
