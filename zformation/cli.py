@@ -505,7 +505,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     from zformation.analysis.plots import plot_sweep
     from zformation.sim.grid import build_grid
-    from zformation.sim.sweep import CODE, METRICS, SweepError, done_record, run_local, run_sweep
+    from zformation.sim.pool import run_local
+    from zformation.sim.sweep import CODE, METRICS, SweepError, done_record, run_sweep
 
     axes = _sweep_axes(args.axes)
     metrics = [m.strip() for m in args.metric.split(",") if m.strip()]

@@ -1,28 +1,24 @@
-"""`zformation sweep`: batch runs over a grid of any config keys, resumable, on all cores.
+"""`zformation sweep`: batch runs over a grid of any config keys, resumable.
 
 Each run writes DIR/runs/<run>.mcap and then DIR/runs/<run>.json (its metrics), both by
 an atomic rename, <run> being the hash of its resolved config and the code's version
 (sim/grid.py). A run whose JSON is there is done: a sweep started again skips it, and
 redoes a run a crash or Ctrl-C left half-written. metrics.csv is written from the JSON
 files once every run is done, so it is the same however many times the sweep stopped.
+The runs go to this machine's cores (sim/pool.py) or a Dask cluster (sim/cluster.py).
 """
 
 from __future__ import annotations
 
 import contextlib
 import csv
-import ctypes
 import json
 import math
-import multiprocessing
 import os
-import signal
 import socket
 import sys
 import time
 from collections.abc import Callable, Generator, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +35,6 @@ CODE = source_version(__version__)
 METRICS = ("shape_distortion", "template_error", "convergence_time", "time_to_goal",
            "min_inter_robot_distance", "min_obstacle_clearance", "collisions",
            "barycenter_error")
-PR_SET_PDEATHSIG = 1  # prctl(2)
 FORMED_BAND = 0.1  # m: a run "formed" if its final sides are this close to its twin's
 
 Task = tuple[str, str, tuple[str, ...], str]  # run, config JSON, overrides, out dir
@@ -102,64 +97,6 @@ def done_record(out_dir: Path, run: str) -> dict | None:
         return None
     ok = record.get("run") == run and (out_dir / "runs" / f"{run}.mcap").exists()
     return record if ok else None
-
-
-class _Timeout(Exception):
-    pass
-
-
-def _alarm(signum: int, frame: object) -> None:
-    raise _Timeout
-
-
-class _Stopped(SystemExit):
-    """SIGTERM in a worker: a run under way cleans up (run_point), an idle worker exits."""
-
-
-def _stopped(signum: int, frame: object) -> None:
-    raise _Stopped(1)
-
-
-def _start_worker() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep's process stops its workers
-    signal.signal(signal.SIGTERM, _stopped)
-    signal.signal(signal.SIGALRM, _alarm)
-    if sys.platform == "linux":  # SIGTERM when the sweep's process dies (killed, crashed)
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-def _pool_task(args: tuple[Task, float | None]) -> Outcome:
-    (run, config_json, overrides, out_dir), timeout = args
-    if timeout:
-        signal.setitimer(signal.ITIMER_REAL, timeout)
-    try:
-        return run, run_point(run, config_json, overrides, out_dir), None
-    except _Timeout:
-        return run, None, f"timed out after {timeout:g} s"
-    except _Stopped:
-        os._exit(1)  # not back to the pool's loop, which would take the next run
-    except Exception as exc:  # one failed run must not stop the others
-        return run, None, f"{type(exc).__name__}: {exc}"
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0.0)
-
-
-def run_local(tasks: list[Task], workers: int | None = None,
-              timeout: float | None = None) -> Generator[Outcome, None, None]:
-    """The runs on this machine's cores; leaving early (Ctrl-C) stops the workers."""
-    pool = ProcessPoolExecutor(workers or os.cpu_count(), initializer=_start_worker)
-    try:
-        futures = {pool.submit(_pool_task, (t, timeout)): t[0] for t in tasks}
-        for future in as_completed(futures):
-            try:
-                yield future.result()
-            except BrokenProcessPool as exc:  # a worker died (killed, out of memory)
-                yield futures[future], None, f"its worker died ({exc})"
-    finally:
-        pool.shutdown(wait=False, cancel_futures=True)
-        for child in multiprocessing.active_children():  # the pool's workers
-            child.terminate()
-        pool.shutdown(wait=True)
 
 
 def run_sweep(points: list[Point], out_dir: Path, execute: Execute,
