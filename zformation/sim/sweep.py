@@ -95,7 +95,8 @@ def done_record(out_dir: Path, run: str) -> dict | None:
         record = json.loads((out_dir / "runs" / f"{run}.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    ok = record.get("run") == run and (out_dir / "runs" / f"{run}.mcap").exists()
+    ok = (record.get("run") == run and record.get("code") == CODE  # not another install's
+          and (out_dir / "runs" / f"{run}.mcap").exists())
     return record if ok else None
 
 
