@@ -5,10 +5,14 @@ router's shedding (zformation/net/shedding.py), beside the same run without a fl
 Reports per case: the run's wall time (the world's start to end status events), whether
 its truth equals the batch run's (1e-6 m), what the world and the robots refused, what
 the flooder put, and the run's fastest tick and closest same-key states at the recorder
-(what LOCKSTEP_RATE must allow). Usage:
+(what LOCKSTEP_RATE must allow). With --tls the fleet runs over mutual TLS with the
+router's access control (deploy/tls/, deploy/zenoh/router-tls.json5, throwaway
+certificates) and the flooder authenticates as robot 1: the cases are then the clean run
+and its flood, and each row counts the forgeries that reached the recorder, per key.
+Usage:
 
     python bench/bench_flood.py [--clock lockstep|realtime] [--duration 20] [--repeat 1] \
-        [--nice 0] [--out bench/results/flood.json]
+        [--nice 0] [--tls] [--out bench/results/flood.json]
 """
 
 from __future__ import annotations
@@ -34,12 +38,13 @@ from machine import machine_facts  # noqa: E402
 
 from zformation.config import load_config  # noqa: E402
 from zformation.net import keys  # noqa: E402
-from zformation.net.messages import Event, MessageError, State, Truth  # noqa: E402
+from zformation.net.messages import Command, Event, MessageError, Sense, State, Truth  # noqa: E402
 from zformation.runlog import read_raw, read_run_log  # noqa: E402
 from zformation.sim.batch import run_batch  # noqa: E402
 
 FIG5 = ROOT / "configs" / "paper_fig5.toml"
 IDS = (0, 1, 2, 3)
+FLOODER_ID = 1  # with --tls, the robot whose certificate the flooder holds
 
 
 def free_port() -> int:
@@ -69,15 +74,52 @@ def stop(procs: dict[str, subprocess.Popen]) -> None:
         p.wait(timeout=30)
 
 
+class Tls:
+    """Throwaway certificates for the fleet and each node's Zenoh config file."""
+
+    def __init__(self, tmp: Path):
+        self.dir = tmp / "tls"
+        subprocess.run(["bash", str(ROOT / "deploy" / "tls" / "make_certs.sh"), str(self.dir),
+                        "localhost", *map(str, IDS)], check=True, capture_output=True)
+
+    def router(self, endpoint: str) -> Path:
+        import zenoh
+
+        config = zenoh.Config.from_file(ROOT / "deploy" / "zenoh" / "router-tls.json5")
+        config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        for key, name in (("root_ca_certificate", "ca.crt"), ("listen_certificate",
+                          "router.crt"), ("listen_private_key", "router.key")):
+            config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(self.dir / name)))
+        path = self.dir / "router.json"
+        path.write_text(str(config))
+        return path
+
+    def node(self, cert: str, endpoint: str) -> Path:
+        import zenoh
+
+        config = zenoh.Config.from_file(ROOT / "deploy" / "zenoh" / "client-tls.json5")
+        config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        for key, name in (("root_ca_certificate", "ca.crt"),
+                          ("connect_certificate", f"{cert}.crt"),
+                          ("connect_private_key", f"{cert}.key")):
+            config.insert_json5(f"transport/link/tls/{key}", json.dumps(str(self.dir / name)))
+        path = self.dir / f"{cert}.json"
+        path.write_text(str(config))
+        return path
+
+
 def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
-             tmp: Path) -> dict:
+             tmp: Path, tls: Tls | None = None) -> dict:
     port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     sets = ["--set", f"scenario.duration={duration:g}",
             "--set", f'network.world_listen=["{ep}"]']
     out = tmp / f"run-{flood}-{shed}.mcap"
     procs: dict[str, subprocess.Popen] = {}
     files = contextlib.ExitStack()
+
+    def node(cert: str) -> list[str]:
+        return ["--zenoh-config", tls.node(cert, ep), "--mode", "client"] if tls else []
 
     def start(name: str, argv: list[str], **kw) -> None:
         output = files.enter_context((tmp / f"{name}.out").open("w"))
@@ -87,18 +129,20 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
     with files:
         files.callback(stop, procs)  # last: once every output file is closed
         router = ["router", FIG5, *sets] if shed else ["router"]
-        start("router", zf(*router, "--listen", ep))
+        tls_router = ["--zenoh-config", tls.router(ep)] if tls else []
+        start("router", zf(*router, "--listen", ep, *tls_router))
         time.sleep(1.0)
-        start("recorder", zf("record", FIG5, "--out", out, *sets))
+        start("recorder", zf("record", FIG5, "--out", out, *sets, *node("recorder")))
         for rid in IDS:
             start(f"robot{rid}", zf("robot", FIG5, "--id", rid, "--expect-recorder", "--json",
-                                              *sets))
+                                    *sets, *node(f"robot-{rid}")))
         if flood:
+            identity = [str(tls.node(f"robot-{FLOODER_ID}", ep))] if tls else []
             start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, "paper",
-                              ",".join(map(str, IDS)), str(10 * duration)],
+                              ",".join(map(str, IDS)), str(10 * duration), *identity],
                   preexec_fn=lambda: os.nice(nice))
         start("world", zf("world", FIG5, "--clock", clock, "--expect-recorder",
-                          "--json", "--connect", ep, *sets))
+                          "--json", "--connect", ep, *sets, *node("world")))
         procs["world"].wait(timeout=1200)
         for name in ("flooder", *(f"robot{rid}" for rid in IDS), "recorder"):
             if name in procs:
@@ -112,7 +156,7 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
            "completed": world["end"]["completed"],
            "world_rejected": sum(world["end"]["rejected"].values()),
            "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
-           "log": log}
+           "log": log, "forged_at_recorder": forgeries(out)}
     row.update(tick_spacing(out))
     if flood:
         flooded = json.loads(texts["flooder"].strip().splitlines()[-1])
@@ -127,6 +171,28 @@ def genuine(raw: dict, key: str, decode) -> list[tuple[float, object]]:
         with contextlib.suppress(MessageError):
             out.append((t / 1e9, decode(data)))
     return out
+
+
+def forgeries(path: Path) -> dict[str, int]:
+    """Per key, the messages the recorder logged that are not the genuine run's: ones that
+    do not decode, or decode as another robot's (the flooder's; a genuine message of robot
+    k on its own key always decodes, with id k)."""
+    decoders = {"sense": Sense.decode, "cmd": Command.decode, "state": State.decode}
+    counts: dict[str, int] = {}
+    for key, messages in read_raw(path).messages.items():
+        robot = keys.parse_robot_key(key)
+        decode = decoders.get(robot[1]) if robot else None
+        if decode is None:
+            continue
+        bad = 0
+        for _, data in messages:
+            try:
+                bad += decode(data).id != robot[0]
+            except MessageError:
+                bad += 1
+        if bad:
+            counts[key] = bad
+    return counts
 
 
 def tick_spacing(path: Path) -> dict:
@@ -152,22 +218,31 @@ def tick_spacing(path: Path) -> dict:
                                       "latency") if k in detail}}
 
 
+CASES = ((False, True), (True, False), (True, True))  # (flood, shed): clean, plain, shedding
+CASES_TLS = ((False, True), (True, True))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--nice", type=int, default=0, help="the flooder's niceness")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--tls", action="store_true",
+                        help="mutual TLS and the ACL; the flooder authenticates as robot 1")
     parser.add_argument("--out", default="bench/results/flood.json")
     args = parser.parse_args()
     facts = machine_facts(load_at_start=os.getloadavg())
     config = load_config(FIG5, [f"scenario.duration={args.duration:g}"])
     with tempfile.TemporaryDirectory() as tmp:
         batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
+        tls = Tls(Path(tmp)) if args.tls else None
+        cases = CASES_TLS if tls else CASES
         rows = []
         for _ in range(args.repeat):
-            for flood, shed in ((False, True), (True, False), (True, True)):
-                row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp))
+            for flood, shed in cases:
+                row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp),
+                               tls)
                 log = row.pop("log")
                 row["equals_batch"] = None if args.clock == "realtime" else bool(
                     np.asarray(log.poses).shape == np.asarray(batch.poses).shape
@@ -177,8 +252,9 @@ def main() -> None:
     measure = "missed_periods" if args.clock == "realtime" else "wall_s"
     summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}":
                float(np.median([r[measure] for r in rows if (r["flood"], r["shed"]) == (f, s)]))
-               for f, s in ((False, True), (True, False), (True, True))}
-    result = {"machine": facts, "clock": args.clock, "duration": args.duration, "rows": rows,
+               for f, s in cases}
+    result = {"machine": facts, "clock": args.clock, "duration": args.duration,
+              "tls": args.tls, "rows": rows,
               f"median_{measure}": summary}
     print(json.dumps(summary))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

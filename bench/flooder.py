@@ -1,12 +1,13 @@
 """A client that floods every fleet key it can reach, as fast as one Python process puts.
 
-    python bench/flooder.py ENDPOINT FLEET IDS SECONDS [--json]
+    python bench/flooder.py ENDPOINT FLEET IDS SECONDS [ZENOH_CONFIG]
 
 Waits for the run's first truth, then puts round the keys (each robot's sense, state, cmd
 and links, the world's events and truth, control/impair) until the run's end event or
 SECONDS: malformed payloads, and well-formed ones every receiver must refuse (a wrong CRC,
 a wrong id or cell, a stale tick), small and 60 KiB large; never a copy of a genuine
-message. Prints one JSON line: what it put, per key, and for how long.
+message. Prints one JSON line: what it put, per key, and for how long. ZENOH_CONFIG: a
+client config file to start from (with TLS, the certificate it authenticates with).
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def payloads(key: str, rid: int) -> list[bytes]:
 def main() -> int:
     endpoint, fleet, ids_text, seconds = sys.argv[1:5]
     ids = [int(i) for i in ids_text.split(",")]
-    config = zenoh.Config()
+    config = zenoh.Config.from_file(sys.argv[5]) if len(sys.argv) > 5 else zenoh.Config()
     config.insert_json5("mode", '"client"')
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
     config.insert_json5("scouting/multicast/enabled", "false")
