@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
 import numpy as np
@@ -35,6 +36,13 @@ RESEND_AFTER = 0.1  # s waiting for neighbours in lockstep before re-sending our
 RESEND_MAX = 2.0  # ... and the wait doubles up to this: a slow tick is not a lost message
 FUTURE_TICKS = 2  # states (lockstep) and senses (real time) at most this many ticks ahead
 Held = tuple[State, bytes, cells.Cell, float]  # a state before the first sense, and when
+
+
+@lru_cache(maxsize=1 << 12)
+def _state_cell(pose: tuple[float, float, float], offset: float, side: float) -> cells.Cell:
+    """``cells.pose_cell`` of a state's pose: a batch's robots that hear a state share its
+    decoded object, and so its pose, and compute its cell once."""
+    return cells.pose_cell(pose, offset, side)
 
 
 @dataclass(frozen=True)
@@ -118,8 +126,8 @@ class Policy(Protocol):
     def coalesces(self, perfect: bool) -> bool:
         """May the shell keep states in rings and hand over the latest at a sense?"""
 
-    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
-        """Is a state from `cell` worth decoding?"""
+    def heard(self, tick: Tick) -> frozenset[cells.Cell] | None:
+        """The cells whose states are worth decoding during `tick` (None: every cell)."""
 
     def stale(self, senses: int) -> int:
         """Of `senses` senses that came together, how many (the oldest) to skip."""
@@ -153,6 +161,8 @@ class RobotCore:
         """`log`: a line for people; `emit(event, **fields)`: the same as a status event."""
         self.config, self.id, self.clock, self.log = config, robot_id, clock or Clock(), log
         self.emit = emit
+        self.offset = config.control.offset
+        self.side = config.runtime.cell_side(config.control.interaction_range)
         self.counts = Counts()
         self.world_alive = False
         self.done = False
@@ -166,6 +176,7 @@ class RobotCore:
         self.receiver = Receiver(self.config, self.id)
         self.policy: Policy | None = None  # chosen by the first sense's clock
         self.tick: Tick | None = None
+        self.heard: frozenset[cells.Cell] | None = None  # the policy's, for this tick
         self.held: dict[tuple[int, int], Held] = {}  # (id, tick): states before that sense
 
     @property
@@ -180,14 +191,10 @@ class RobotCore:
         self.counts.stale_senses += skip
         return skip
 
-    @property
-    def _side(self) -> float:
-        return self.config.runtime.cell_side(self.config.control.interaction_range)
-
     def _subscription(self, pose: Sequence[float]) -> frozenset[cells.Cell]:
-        offset = self.config.control.offset
+        offset = self.offset
         return cells.subscription(pose[0] + offset * math.cos(pose[2]),
-                                  pose[1] + offset * math.sin(pose[2]), self._side,
+                                  pose[1] + offset * math.sin(pose[2]), self.side,
                                   self.config.runtime.cell_margin)
 
     # -- inputs -----------------------------------------------------------------------------
@@ -233,13 +240,14 @@ class RobotCore:
         velocity = (float(self.controller.velocity[0]), float(self.controller.velocity[1]))
         own = State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles, velocity,
                     self.clock.wall()).encode()
-        tick = self.tick = Tick(sense, cells.pose_cell(sense.pose, self.config.control.offset,
-                                                       self._side), own, seq)
+        tick = self.tick = Tick(sense, cells.pose_cell(sense.pose, self.offset, self.side),
+                                own, seq)
         self.cells = self._subscription(sense.pose)
+        heard = self.heard = policy.heard(tick)
         self._offer(policy.start(tick), tick)
         held, self.held = self.held, {}
         for state, payload, cell, at in held.values():
-            if policy.hears(tick, cell):
+            if heard is None or cell in heard:
                 self._take(state, payload, cell, at, policy, tick)
         return [Out("state", own, tick.cell)] + self._command()
 
@@ -248,20 +256,22 @@ class RobotCore:
         """A state that came on the subscription of `cell`, from the key of `sender`;
         `state`: the payload decoded already (the batch's bus decodes once for all)."""
         self.counts.delivered += 1
-        policy, tick = self.policy, self.tick
-        if policy is not None and tick is not None and not policy.hears(tick, cell):
+        heard = self.heard
+        if heard is not None and cell not in heard:
             return []  # not decoded
-        state = state or self._decode(State.decode, payload)
         if state is None:
-            return []
+            state = self._decode(State.decode, payload)
+            if state is None:
+                return []
         if sender is not None and sender != state.id:
             return self._reject("id_mismatch")
-        if cells.pose_cell(state.pose, self.config.control.offset, self._side) != cell:
+        if _state_cell(tuple(state.pose), self.offset, self.side) != cell:
             return self._reject("wrong_cell")
         if state.id == self.id:
             return []  # our own, looped back
         if state.id not in self.receiver.links:
             return self._reject("unknown_robot")
+        policy, tick = self.policy, self.tick
         if policy is None or tick is None:
             self._hold(state, payload, cell)
             return []
@@ -284,19 +294,19 @@ class RobotCore:
               tick: Tick) -> bool:
         """A state to the policy; True if a command may now be due."""
         verdict = policy.take_state(state, payload, cell, tick, at)
+        if verdict is None:
+            return False
         if isinstance(verdict, Reject):
             self._reject(verdict.reason)
             return False
-        if verdict is None:
-            return False
-        self._offer(verdict, tick)
+        if verdict:
+            self._offer(verdict, tick)
         return policy.commands_on_states
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
-        if offers:
-            own_xy = np.array(tick.sense.pose[:2])
-            for state, payload, at in offers:
-                self.receiver.offer(state, payload, at, own_xy)
+        own_xy = tick.sense.pose[:2]
+        for state, payload, at in offers:
+            self.receiver.offer(state, payload, at, own_xy)
 
     def on_states(self, latest: list[tuple[bytes, cells.Cell, int | None]]) -> None:
         """Real time, coalesced: the latest state per key, handed over just before a sense."""
@@ -415,8 +425,11 @@ class Lockstep:
     def __init__(self, clock: Clock):
         self.clock = clock
         self.members: frozenset[int] = frozenset()
-        self.arrived: dict[int, set[int]] = {}  # tick -> ids whose state came
-        self.early: list[tuple[State, bytes, cells.Cell]] = []  # before our sense of its tick
+        self.window: frozenset[cells.Cell] = frozenset()  # the cells whose states we use
+        self.arrived: set[int] = set()  # ids whose state of the current tick came ...
+        self.missing = 0  # ... and how many members' have not
+        # tick -> id -> the first state of a tick ahead of ours, in the order they came
+        self.early: dict[int, dict[int, tuple[State, bytes, cells.Cell]]] = {}
         self.resend_at = math.inf
         self.resend_wait = RESEND_AFTER
         self.tick_started = math.nan  # monotonic time of the current tick's sense
@@ -424,8 +437,8 @@ class Lockstep:
     def coalesces(self, perfect: bool) -> bool:
         return False  # every state of the tick is an arrival to count
 
-    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
-        return True  # ... whatever its cell
+    def heard(self, tick: Tick) -> None:
+        return None  # ... whatever its cell
 
     def stale(self, senses: int) -> int:
         return 0  # every tick, in order
@@ -438,6 +451,7 @@ class Lockstep:
             # the world sent this tick again: it may have missed our command or a state,
             # and whom we wait for may have changed (a robot gone)
             self.members = frozenset(sense.members) - {sense.id}
+            self.missing = len(self.members - self.arrived)
             return "again"
         if sense.tick < current:
             return Reject("old_tick")
@@ -454,42 +468,42 @@ class Lockstep:
         # a fleet whose ticks take long waits as long before taking a state for lost
         self.resend_wait = min(max(RESEND_AFTER, 2.0 * last_tick), RESEND_MAX)
         self.resend_at = now + self.resend_wait
-        for k in [k for k in self.arrived if k < sense.tick]:
-            del self.arrived[k]
-        due = [e for e in self.early if e[0].tick == sense.tick]
-        self.early = [e for e in self.early if e[0].tick > sense.tick]
-        return [offer for state, payload, cell in due
-                for offer in self._arrive(state, payload, cell, tick)]
+        for k in [k for k in self.early if k < sense.tick]:
+            del self.early[k]
+        due = self.early.pop(sense.tick, {})
+        self.window = cells.window(tick.cell)
+        self.arrived = set(due)
+        self.missing = len(self.members - self.arrived)
+        return [Offer(state, payload, state.t) for state, payload, cell in due.values()
+                if cell in self.window]
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
                    at: float) -> Reject | list[Offer] | None:
-        """One arrival per (robot, tick)."""
+        """One arrival per (robot, tick); a state of the current tick is used if its cell is
+        in our window (as in batch), at its t (the links' delays are in simulated time)."""
         current = tick.sense.tick
+        if state.tick == current:
+            if state.id in self.arrived:
+                return None
+            self.arrived.add(state.id)
+            if state.id in self.members:
+                self.missing -= 1
+            return [Offer(state, payload, state.t)] if cell in self.window else []
         if state.tick > current + FUTURE_TICKS:
             return Reject("future_tick")
         if state.tick < current:
             return None  # a re-send of a tick we are done with
-        arrived = self.arrived.setdefault(state.tick, set())
-        if state.id in arrived:
+        ahead = self.early.setdefault(state.tick, {})
+        if state.id in ahead:
             return None
-        if state.tick == current:
-            return self._arrive(state, payload, cell, tick)
-        arrived.add(state.id)
-        self.early.append((state, payload, cell))  # offered once our sense of its tick comes
+        ahead[state.id] = (state, payload, cell)  # offered once our sense of its tick comes
         return []
-
-    def _arrive(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick
-                ) -> list[Offer]:
-        """A state of the current tick: used if its cell is in our window (as in batch), at
-        its t (the links' delays are in simulated time)."""
-        self.arrived.setdefault(state.tick, set()).add(state.id)
-        return [Offer(state, payload, state.t)] if cells.hears(tick.cell, cell) else []
 
     def ask(self, tick: Tick) -> Ask | None:
         """The states of this tick, once every member's has come."""
-        sense = tick.sense
-        if not self.members <= self.arrived.get(sense.tick, set()):
+        if self.missing:
             return None
+        sense = tick.sense
         return Ask(sense.t, sense.t, self.members, None)
 
     def next_timer(self, tick: Tick, world_alive: bool) -> float:
@@ -523,8 +537,8 @@ class RealTime:
     def coalesces(self, perfect: bool) -> bool:
         return perfect  # only each robot's latest state can matter
 
-    def hears(self, tick: Tick, cell: cells.Cell) -> bool:
-        return cells.hears(tick.cell, cell)  # not a cell we listen to ahead of need
+    def heard(self, tick: Tick) -> frozenset[cells.Cell]:
+        return cells.window(tick.cell)  # not a cell we listen to ahead of need
 
     def stale(self, senses: int) -> int:
         """A robot that fell behind acts on its newest sense only, instead of working

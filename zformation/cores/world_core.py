@@ -327,6 +327,7 @@ class LockstepWorld:
         self.core = core
         self.members: tuple[int, ...] = ()  # the robots sensed this tick
         self.commands: dict[int, Command] = {}  # of the current tick
+        self.pending: set[int] = set()  # members whose command for this tick has not come
         self.commanded: set[int] = set()  # robots that sent a command of some tick
         self.heard: dict[int, tuple[int, ...]] = {}  # whom each member waits for
         self.readings: dict[int, Reading] = {}  # each member's reading of this tick
@@ -355,19 +356,21 @@ class LockstepWorld:
         else:
             self.commands[cmd.id] = cmd
             self.commanded.add(cmd.id)
+            self.pending.discard(cmd.id)
 
     def on_state(self, rid: int) -> None:
         self.sharing.add(rid)
 
     def waiting_for(self) -> list[int]:
         """Members still alive whose command for this tick has not come."""
-        return [rid for rid in self.members if rid in self.core.alive and rid not in self.commands]
+        alive, pending = self.core.alive, self.pending
+        return [rid for rid in self.members if rid in alive and rid in pending]
 
     def progress(self) -> list[Put]:
         """After an input: a robot up while none was, or the tick's last command."""
         if self.idle_until is not None:
             return self._start_tick() if self.core.alive else []
-        if self.window_until is None and not self.waiting_for():
+        if self.window_until is None and self.pending.isdisjoint(self.core.alive):
             return self._complete()
         return []
 
@@ -396,7 +399,7 @@ class LockstepWorld:
         self.idle_until = None
         self.members = tuple(sorted(core.alive))
         out = self._senses()
-        self.commands = {}
+        self.commands, self.pending = {}, set(self.members)
         out.append(core.sim.truth(core.tick))  # after the senses: only the log waits on it
         now = core.clock.monotonic()
         self.started = now

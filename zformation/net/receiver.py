@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from collections.abc import Set as AbstractSet
 
 import numpy as np
@@ -33,26 +34,37 @@ def report_due(tick: int, robot_id: int, every: int) -> bool:
     return (tick + 1 + robot_id) % every == 0
 
 
-class Tally:
-    """Running count, mean, population standard deviation and max (Welford), and the last
-    AGE_WINDOW values for a percentile: O(1) per value, so a report costs the same at
-    any point of a run."""
+class Moments:
+    """Running count, mean and population standard deviation (Welford): O(1) per value,
+    so a report costs the same at any point of a run."""
 
     def __init__(self) -> None:
-        self.count, self.mean, self._m2, self.max = 0, 0.0, 0.0, -math.inf
-        self.recent: deque[float] = deque(maxlen=AGE_WINDOW)
+        self.count, self.mean, self._m2 = 0, 0.0, 0.0
 
     def add(self, x: float) -> None:
         self.count += 1
         delta = x - self.mean
         self.mean += delta / self.count
         self._m2 += delta * (x - self.mean)
-        self.max = max(self.max, x)
-        self.recent.append(x)
 
     @property
     def std(self) -> float:
         return math.sqrt(self._m2 / self.count) if self.count else 0.0
+
+
+class Tally(Moments):
+    """``Moments``, the max, and the last AGE_WINDOW values for a percentile."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.max = -math.inf
+        self.recent: deque[float] = deque(maxlen=AGE_WINDOW)
+
+    def add(self, x: float) -> None:
+        super().add(x)
+        if x > self.max:
+            self.max = x
+        self.recent.append(x)
 
     def p95(self) -> float:
         """95th percentile of the recent values, linearly interpolated as numpy's default."""
@@ -82,10 +94,10 @@ class Receiver:
         self.latest: dict[int, State] = {}
         self.rejected: dict[int, int] = {j: 0 for j in self.links}
         self.ages: dict[int, Tally] = {j: Tally() for j in self.links}
-        self.delays: dict[int, Tally] = {j: Tally() for j in self.links}
+        self.delays: dict[int, Moments] = {j: Moments() for j in self.links}
         self._pushed = 0
 
-    def offer(self, state: State, payload: bytes, now: float, own_xy: np.ndarray) -> None:
+    def offer(self, state: State, payload: bytes, now: float, own_xy: Sequence[float]) -> None:
         """A state from robot j reached us from the network at `now`."""
         link = self.links.get(state.id)
         if link is None:
