@@ -6,6 +6,7 @@ This is what a robot process runs each control tick; the batch simulation runs t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,7 +78,7 @@ class RobotController:
         self._d_alpha = (None if sigma_d is None
                          else {j: sigma_d[row, c] for c, j in enumerate(config.ids)})
 
-    def step(self, pose: np.ndarray, obstacles: tuple[Obstacle, ...],
+    def step(self, pose: Sequence[float], obstacles: tuple[Obstacle, ...],
              neighbours: list[NeighbourView], t: float) -> np.ndarray:
         """(v_i, ω_i) for this tick (eq. 17 of u_i); updates I_i."""
         c = self.config.control

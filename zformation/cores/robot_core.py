@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
-
-import numpy as np
 
 from zformation.agent.robot import RobotController
 from zformation.config import Config
@@ -163,6 +161,8 @@ class RobotCore:
         self.emit = emit
         self.offset = config.control.offset
         self.side = config.runtime.cell_side(config.control.interaction_range)
+        # ticks between two /links reports: once a second of simulated time
+        self.report_every = max(1, int(round(config.control.rate)))
         self.counts = Counts()
         self.world_alive = False
         self.done = False
@@ -379,11 +379,6 @@ class RobotCore:
             tick, self.world_alive)
 
     # -- output -----------------------------------------------------------------------------
-    @property
-    def report_every(self) -> int:
-        """Ticks between two /links reports: once a second of simulated time."""
-        return max(1, int(round(self.config.control.rate)))
-
     def _command(self) -> list[Out]:
         """The tick's command, once the policy says the states it needs are in."""
         policy, tick = self.policy, self.tick
@@ -397,10 +392,10 @@ class RobotCore:
         ages = None if ask.wall is None else {rid: max(0.0, ask.wall - s.stamp)
                                               for rid, s in receiver.latest.items()}
         views = receiver.views(ask.now, ask.members, ages)
-        cmd = self.controller.step(np.array(sense.pose), sense.obstacles, views, sense.t)
+        cmd = self.controller.step(sense.pose, sense.obstacles, views, sense.t)
         v_omega = (float(cmd[0]), float(cmd[1]))
         payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
-        self.tick = replace(tick, cmd=payload)
+        self.tick = Tick(sense, tick.cell, tick.state, tick.seq, payload)
         out = [Out("cmd", payload, cmd=v_omega)]
         if report_due(sense.tick, self.id, self.report_every):
             out.append(self.link_report())

@@ -5,6 +5,7 @@ the recorder, the viewer and the run log go by."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import lru_cache
 from typing import Any, NamedTuple
 
 from zformation.net.cells import Cell
@@ -116,8 +117,10 @@ def fleet_prefix(fleet: str) -> str:
     return f"zf/{fleet}/**"
 
 
+@lru_cache(maxsize=1 << 12)
 def parse_robot_key(key: str) -> tuple[int, str] | None:
-    """(id, leaf) of a zf/<fleet>/robot/<id>/<leaf>[/<cx>/<cy>] key, else None."""
+    """(id, leaf) of a zf/<fleet>/robot/<id>/<leaf>[/<cx>/<cy>] key, else None (cached: a
+    fleet's keys come again and again)."""
     parts = key.split("/")
     if len(parts) in (5, 7) and parts[0] == "zf" and parts[2] == "robot" and parts[3].isdigit():
         if len(parts) == 7 and parts[4] != "state":

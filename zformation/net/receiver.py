@@ -61,7 +61,7 @@ class Tally(Moments):
         self.recent: deque[float] = deque(maxlen=AGE_WINDOW)
 
     def add(self, x: float) -> None:
-        super().add(x)
+        Moments.add(self, x)
         if x > self.max:
             self.max = x
         self.recent.append(x)
