@@ -421,8 +421,9 @@ class LockstepWorld:
         in_cell: dict = {}
         for rid in members:
             in_cell.setdefault(cell[rid], []).append(rid)
-        self.heard = {rid: tuple(sorted(j for c in window(cell[rid]) for j in in_cell.get(c, ())))
-                      for rid in members}
+        around = {c: tuple(sorted(j for w in window(c) for j in in_cell.get(w, ())))
+                  for c in in_cell}  # once per occupied cell: its robots wait for the same
+        self.heard = {rid: around[cell[rid]] for rid in members}
         return [core.sense(rid, self.readings[rid], self.heard[rid]) for rid in members]
 
     def _resend(self, members: tuple[int, ...] | list[int]) -> list[Put]:
