@@ -265,7 +265,7 @@ class RobotCore:
                 return []
         if sender is not None and sender != state.id:
             return self._reject("id_mismatch")
-        if _state_cell(tuple(state.pose), self.offset, self.side) != cell:
+        if _state_cell(state.pose, self.offset, self.side) != cell:
             return self._reject("wrong_cell")
         if state.id == self.id:
             return []  # our own, looped back
@@ -292,7 +292,7 @@ class RobotCore:
 
     def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float, policy: Policy,
               tick: Tick) -> bool:
-        """A state to the policy; True if a command may now be due."""
+        """A state to the policy; True if the tick's command is now due."""
         verdict = policy.take_state(state, payload, cell, tick, at)
         if verdict is None:
             return False
@@ -301,12 +301,11 @@ class RobotCore:
             return False
         if verdict:
             self._offer(verdict, tick)
-        return policy.commands_on_states
+        return policy.commands_on_states and tick.cmd is None and policy.ask(tick) is not None
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
-        own_xy = tick.sense.pose[:2]
         for state, payload, at in offers:
-            self.receiver.offer(state, payload, at, own_xy)
+            self.receiver.offer(state, payload, at, tick.sense.pose)
 
     def on_states(self, latest: list[tuple[bytes, cells.Cell, int | None]]) -> None:
         """Real time, coalesced: the latest state per key, handed over just before a sense."""

@@ -97,8 +97,9 @@ class Receiver:
         self.delays: dict[int, Moments] = {j: Moments() for j in self.links}
         self._pushed = 0
 
-    def offer(self, state: State, payload: bytes, now: float, own_xy: Sequence[float]) -> None:
-        """A state from robot j reached us from the network at `now`."""
+    def offer(self, state: State, payload: bytes, now: float, own: Sequence[float]) -> None:
+        """A state from robot j reached us from the network at `now`, at our pose `own`
+        (x, y first)."""
         link = self.links.get(state.id)
         if link is None:
             return
@@ -107,7 +108,7 @@ class Receiver:
             self.delays[state.id].add(0.0)
             self._take(state)
             return
-        distance = math.dist(state.pose[:2], own_xy)
+        distance = math.hypot(state.pose[0] - own[0], state.pose[1] - own[1])
         for deliver_at, data in link.offer(payload, now, distance):
             self.delays[state.id].add(deliver_at - now)
             self.queue.push(deliver_at, self._pushed, (state.id, data, payload, state))
