@@ -7,7 +7,7 @@ This is what a robot process runs each control tick; the batch simulation runs t
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,9 +18,9 @@ from zformation.control.laws import obstacle_push, robot_velocity
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 
 
-@dataclass(frozen=True)
-class NeighbourView:
-    """What robot j shared, as robot i uses it: pose, obstacles, velocity u_j, age [s]."""
+class NeighbourView(NamedTuple):
+    """What robot j shared, as robot i uses it: pose, obstacles, velocity u_j, age [s] (a
+    named tuple: a robot builds one per neighbour per tick)."""
 
     id: int
     pose: tuple[float, float, float]

@@ -43,8 +43,7 @@ def _state_cell(pose: tuple[float, float, float], offset: float, side: float) ->
     return cells.pose_cell(pose, offset, side)
 
 
-@dataclass(frozen=True)
-class Out:
+class Out(NamedTuple):
     """Something to publish: leaf in "state", "cmd", "links" (the state in `cell`; a
     command also as its (v, ω), for a body that speaks another format)."""
 
