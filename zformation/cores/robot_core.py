@@ -37,9 +37,9 @@ Held = tuple[State, bytes, cells.Cell, float]  # a state before the first sense,
 
 
 @lru_cache(maxsize=1 << 12)
-def _state_cell(pose: tuple[float, float, float], offset: float, side: float) -> cells.Cell:
-    """``cells.pose_cell`` of a state's pose: a batch's robots that hear a state share its
-    decoded object, and so its pose, and compute its cell once."""
+def _pose_cell(pose: tuple[float, ...], offset: float, side: float) -> cells.Cell:
+    """``cells.pose_cell``, cached on the pose: a robot's state has its sense's pose, and
+    the robots of a batch that hear a state share its decoded pose."""
     return cells.pose_cell(pose, offset, side)
 
 
@@ -239,7 +239,7 @@ class RobotCore:
         velocity = (float(self.controller.velocity[0]), float(self.controller.velocity[1]))
         own = State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles, velocity,
                     self.clock.wall()).encode()
-        tick = self.tick = Tick(sense, cells.pose_cell(sense.pose, self.offset, self.side),
+        tick = self.tick = Tick(sense, _pose_cell(tuple(sense.pose), self.offset, self.side),
                                 own, seq)
         self.cells = self._subscription(sense.pose)
         heard = self.heard = policy.heard(tick)
@@ -264,7 +264,7 @@ class RobotCore:
                 return []
         if sender is not None and sender != state.id:
             return self._reject("id_mismatch")
-        if _state_cell(state.pose, self.offset, self.side) != cell:
+        if _pose_cell(state.pose, self.offset, self.side) != cell:
             return self._reject("wrong_cell")
         if state.id == self.id:
             return []  # our own, looped back
