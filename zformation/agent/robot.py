@@ -6,7 +6,8 @@ This is what a robot process runs each control tick; the batch simulation runs t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -17,9 +18,9 @@ from zformation.control.laws import obstacle_push, robot_velocity
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 
 
-@dataclass(frozen=True)
-class NeighbourView:
-    """What robot j shared, as robot i uses it: pose, obstacles, velocity u_j, age [s]."""
+class NeighbourView(NamedTuple):
+    """What robot j shared, as robot i uses it: pose, obstacles, velocity u_j, age [s] (a
+    named tuple: a robot builds one per neighbour per tick)."""
 
     id: int
     pose: tuple[float, float, float]
@@ -77,7 +78,7 @@ class RobotController:
         self._d_alpha = (None if sigma_d is None
                          else {j: sigma_d[row, c] for c, j in enumerate(config.ids)})
 
-    def step(self, pose: np.ndarray, obstacles: tuple[Obstacle, ...],
+    def step(self, pose: Sequence[float], obstacles: tuple[Obstacle, ...],
              neighbours: list[NeighbourView], t: float) -> np.ndarray:
         """(v_i, ω_i) for this tick (eq. 17 of u_i); updates I_i."""
         c = self.config.control
