@@ -5,9 +5,10 @@ Beside them, the viewer channels (zformation/viz/viewer.py): JSON messages with 
 topics the recorder saw on rmw_zenoh keys: CDR payloads on channels named by their ROS 2
 topic, with a ``ros2msg`` schema record (see ``RunLogWriter.typed_channel``). ``read_raw``
 and the analysis read only the msgpack ones; ``read_raw(keep_cdr=True)`` also keeps the
-cdr channels (for the rosbag2 export). The only module that imports mcap. Writing is
-chunked and zstd-compressed; reading is sequential and tolerant, so a file cut short by a
-crash still yields every complete chunk (``RunLog.truncated`` says so).
+cdr channels (for the rosbag2 export). The only module that imports mcap (whose record
+classes write every record but the messages, which go in one ``struct.pack`` each).
+Writing is chunked and zstd-compressed; reading is sequential and tolerant, so a file cut
+short by a crash still yields every complete chunk (``RunLog.truncated`` says so).
 """
 
 from __future__ import annotations
@@ -15,15 +16,32 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, BinaryIO
 
+import lz4.frame
 import numpy as np
-from mcap.exceptions import McapError
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from zformation.control.geometry import Obstacle
 from zformation.errors import RunLogError
@@ -35,6 +53,152 @@ LIBRARY = "zformation"
 ENCODING = "msgpack"
 VIEWER_ENCODING, SCHEMA_ENCODING = "json", "jsonschema"
 CDR_ENCODING, ROS2_SCHEMA_ENCODING = "cdr", "ros2msg"
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+_MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log and publish time
+
+
+class _McapWriter:
+    """A chunked, zstd-compressed MCAP file as the mcap package's Writer lays it out (the
+    same records, indexes and summary, written with its record classes), but for the
+    message path: one ``struct.pack`` a message into the chunk in progress."""
+
+    def __init__(self, file: BinaryIO, chunk_size: int, library: str):
+        self._file, self._chunk_size = file, chunk_size
+        self._zstd = zstandard.ZstdCompressor()
+        self._schemas: list[Schema] = []
+        self._channels: list[Channel] = []
+        self._counts: dict[int, int] = {}
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._messages = 0
+        self._start, self._end = 0, 0  # the file's first and last log time
+        self._new_chunk()
+        self._out(_MAGIC)
+        self._records(Header("", library))
+
+    def _new_chunk(self) -> None:
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._index: dict[int, list[int]] = {}  # channel -> log time, offset, log time, ...
+        self._chunk_start, self._chunk_end = 1 << 64, 0
+
+    def _out(self, data: bytes) -> int:
+        """Append to the file; its offset there."""
+        offset = self._file.tell()
+        self._file.write(data)
+        return offset
+
+    def _records(self, *records: Any) -> int:
+        builder = RecordBuilder()
+        for record in records:
+            record.write(builder)
+        return self._out(builder.end())
+
+    def _in_chunk(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        data = builder.end()
+        self._parts.append(data)
+        self._size += len(data)
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self._schemas) + 1, data=data, encoding=encoding, name=name)
+        self._schemas.append(schema)
+        self._in_chunk(schema)
+        return schema.id
+
+    def register_channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        channel = Channel(id=len(self._channels) + 1, topic=topic, message_encoding=encoding,
+                          schema_id=schema_id, metadata={})
+        self._channels.append(channel)
+        self._counts[channel.id] = 0
+        self._in_chunk(channel)
+        return channel.id
+
+    def add_message(self, channel: int, log_time: int, data: bytes, publish_time: int,
+                    sequence: int) -> None:
+        index = self._index.get(channel)
+        if index is None:
+            index = self._index[channel] = []
+        index += (log_time, self._size)
+        self._parts += (_MESSAGE.pack(5, 22 + len(data), channel, sequence, log_time,
+                                      publish_time), data)
+        self._size += 31 + len(data)
+        self._chunk_start = min(self._chunk_start, log_time)
+        self._chunk_end = max(self._chunk_end, log_time)
+        self._counts[channel] += 1
+        self._messages += 1
+        if self._size > self._chunk_size:
+            self.flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        builder = RecordBuilder()
+        Metadata(name=name, metadata=data).write(builder)
+        record = builder.end()
+        self._metadata_indexes.append(MetadataIndex(self._out(record), len(record), name))
+
+    def flush(self) -> None:
+        """Write the chunk in progress (if it holds a message) and its message indexes."""
+        if not self._index:
+            return
+        data = b"".join(self._parts)
+        compressed = self._zstd.compress(data)
+        self._start = (min(self._start, self._chunk_start) if self._chunk_indexes
+                       else self._chunk_start)
+        self._end = max(self._end, self._chunk_end)
+        chunk = self._records(Chunk(compression="zstd", data=compressed,
+                                    message_start_time=self._chunk_start,
+                                    message_end_time=self._chunk_end,
+                                    uncompressed_crc=zlib.crc32(data),
+                                    uncompressed_size=len(data)))
+        indexes_start = self._file.tell()
+        builder, offsets = RecordBuilder(), {}
+        for channel, flat in self._index.items():
+            offsets[channel] = indexes_start + builder.count
+            MessageIndex(channel, list(zip(flat[::2], flat[1::2], strict=True))).write(builder)
+        indexes = builder.end()
+        self._out(indexes)
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            chunk_start_offset=chunk, chunk_length=indexes_start - chunk,
+            message_index_offsets=offsets, message_index_length=len(indexes),
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
+        self._new_chunk()
+
+    def finish(self) -> None:
+        """The last chunk, the summary (schemas, channels, statistics, indexes) and footer."""
+        self.flush()
+        self._records(DataEnd(0))
+        summary_start = self._file.tell()
+        builder, offsets = RecordBuilder(), []
+        groups = ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+                  (Opcode.STATISTICS, [Statistics(
+                      attachment_count=0, channel_count=len(self._channels),
+                      channel_message_counts={c: n for c, n in self._counts.items() if n},
+                      chunk_count=len(self._chunk_indexes), message_count=self._messages,
+                      message_end_time=self._end, message_start_time=self._start,
+                      metadata_count=len(self._metadata_indexes),
+                      schema_count=len(self._schemas))]),
+                  (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
+                  (Opcode.METADATA_INDEX, self._metadata_indexes))
+        for opcode, records in groups:
+            start = builder.count
+            for record in records:
+                record.write(builder)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
+                                         group_length=builder.count - start))
+        offset_start = summary_start + builder.count
+        for offset in offsets:
+            offset.write(builder)
+        summary = builder.end()
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start),
+                         zlib.crc32(summary))
+        self._out(summary)
+        self._records(Footer(summary_start=summary_start, summary_offset_start=offset_start,
+                             summary_crc=crc))
+        self._out(_MAGIC)
 
 
 @dataclass(frozen=True)
@@ -54,9 +218,7 @@ class RunLogWriter:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=LIBRARY)
+        self._writer = _McapWriter(self._file, chunk_size, LIBRARY)
         self._writer.add_metadata(CONFIG_METADATA, {"json": config_json})
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
@@ -134,6 +296,7 @@ class RunLogWriter:
     def flush(self) -> None:
         """Finish the chunk in progress and push it to the file."""
         self._writer.flush()
+        self._file.flush()
 
     def close(self) -> None:
         if not self._closed:
@@ -171,53 +334,134 @@ class RawLog:
     cdr: list[CdrChannel] = field(default_factory=list)
 
 
+_RECORD = struct.Struct("<BQ")
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_MESSAGE_HEAD = struct.Struct("<HIQ")  # channel, sequence, log time
+_CHUNK_HEAD = struct.Struct("<QI")  # uncompressed size and CRC
+
+
+class _Torn(Exception):
+    """A record that runs past the end of what holds it."""
+
+
+def _string(data: bytes, at: int) -> tuple[str, int]:
+    """The length-prefixed string at `at` and the offset after it."""
+    end = at + 4 + _U32.unpack_from(data, at)[0]
+    if end > len(data):
+        raise _Torn
+    return data[at + 4:end].decode(), end
+
+
+def _string_map(data: bytes, at: int) -> dict[str, str]:
+    end = at + 4 + _U32.unpack_from(data, at)[0]
+    at, out = at + 4, {}
+    while at < end:
+        key, at = _string(data, at)
+        out[key], at = _string(data, at)
+    return out
+
+
+def _unchunk(data: bytes, at: int) -> bytes:
+    """The records of the chunk whose content starts at `at`, CRC-checked."""
+    size, crc = _CHUNK_HEAD.unpack_from(data, at + 16)
+    compression, at = _string(data, at + 28)
+    end = at + 8 + _U64.unpack_from(data, at)[0]
+    if end > len(data):
+        raise _Torn
+    blob = data[at + 8:end]
+    if compression == "zstd":
+        records = zstandard.ZstdDecompressor().decompress(blob, max_output_size=size)
+    elif compression == "lz4":
+        records = lz4.frame.decompress(blob)
+    elif compression == "":
+        records = blob
+    else:
+        raise _Torn
+    if crc and zlib.crc32(records) != crc:
+        raise _Torn
+    return records
+
+
+class _RawReader:
+    """Walks an MCAP file's records (and its chunks' records) into a ``RawLog``: one
+    ``struct`` unpack a message, and none for a message of a channel nobody reads (the
+    viewer's)."""
+
+    def __init__(self, out: RawLog, keep_cdr: bool):
+        self.out, self.keep_cdr = out, keep_cdr
+        self.wanted: dict[int, list[tuple[int, bytes]]] = {}  # channel id -> its messages
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}
+        self.cdr: set[int] = set()
+        self.records = 0  # complete records read
+
+    def walk(self, data: bytes, at: int) -> bool:
+        """Every record from `at` on; True at the footer, _Torn on a cut record."""
+        wanted, size = self.wanted, len(data)
+        while at + 9 <= size:
+            opcode, length = _RECORD.unpack_from(data, at)
+            start, at = at + 9, at + 9 + length
+            if at > size:
+                raise _Torn
+            if opcode == 5:
+                channel, _, log_time = _MESSAGE_HEAD.unpack_from(data, start)
+                messages = wanted.get(channel)
+                if messages is not None:
+                    messages.append((log_time, data[start + 22:at]))
+            elif opcode == 6:
+                self.walk(_unchunk(data, start), 0)
+            elif opcode == 4:
+                self._channel(data, start)
+            elif opcode == 3:
+                schema_id = _U16.unpack_from(data, start)[0]
+                name, pos = _string(data, start + 2)
+                encoding, pos = _string(data, pos)
+                self.schemas[schema_id] = (name, encoding,
+                                           data[pos + 4:pos + 4 + _U32.unpack_from(data, pos)[0]])
+            elif opcode == 12:
+                name, pos = _string(data, start)
+                self.out.metadata[name] = _string_map(data, pos)
+            elif opcode == 2:
+                return True
+            self.records += 1
+        if at != size:
+            raise _Torn
+        return False
+
+    def _channel(self, data: bytes, at: int) -> None:
+        channel, schema_id = struct.unpack_from("<HH", data, at)
+        topic, at = _string(data, at + 4)
+        encoding, _ = _string(data, at)
+        if channel in self.wanted or channel in self.cdr:
+            return
+        if encoding == ENCODING:  # not the viewer's
+            self.wanted[channel] = self.out.messages.setdefault(topic, [])
+        elif encoding == CDR_ENCODING:
+            name, schema_encoding, schema_data = self.schemas.get(schema_id, ("", "", b""))
+            cdr = CdrChannel(topic, name, schema_encoding, schema_data)
+            self.out.cdr.append(cdr)
+            self.cdr.add(channel)
+            if self.keep_cdr:
+                self.wanted[channel] = cdr.messages
+
+
 def read_raw(path: str | Path, keep_cdr: bool = False) -> RawLog:
-    """All raw messages (log_time_ns, payload) by topic, tolerating a truncated tail; the
-    cdr channels are listed, and with `keep_cdr` their messages kept."""
+    """All raw messages (log_time_ns, payload) by topic, tolerating a truncated tail (a cut
+    or corrupt chunk and all after it are dropped); the cdr channels are listed, and with
+    `keep_cdr` their messages kept."""
     path = Path(path)
     if not path.is_file():
         raise RunLogError(f"{path}: no such file")
+    data = path.read_bytes()
+    if data[:len(_MAGIC)] != _MAGIC:
+        raise RunLogError(f"{path}: not an MCAP file (no MCAP magic)")
     out = RawLog()
-    topics: dict[int, str] = {}
-    schemas: dict[int, Schema] = {}
-    cdr: dict[int, CdrChannel] = {}
-    with open(path, "rb") as f:
-        records = StreamReader(f, validate_crcs=True).records
-        try:
-            first = True
-            for record in records:
-                first = False
-                if isinstance(record, Channel):
-                    if record.message_encoding == ENCODING:  # not the viewer's
-                        topics[record.id] = record.topic
-                    elif record.message_encoding == CDR_ENCODING and record.id not in cdr:
-                        schema = schemas.get(record.schema_id)
-                        cdr[record.id] = CdrChannel(
-                            record.topic, schema.name if schema else "",
-                            schema.encoding if schema else "", schema.data if schema else b"")
-                        out.cdr.append(cdr[record.id])
-                elif isinstance(record, Message):
-                    topic = topics.get(record.channel_id)
-                    if topic is not None:
-                        out.messages.setdefault(topic, []).append((record.log_time, record.data))
-                    elif keep_cdr and record.channel_id in cdr:
-                        cdr[record.channel_id].messages.append((record.log_time, record.data))
-                elif isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Metadata):
-                    out.metadata[record.name] = dict(record.metadata)
-                elif isinstance(record, Footer):
-                    break
-            else:
-                out.truncated = True
-        except (McapError, EOFError, ValueError, OSError, KeyError) as exc:
-            if first and not out.metadata:
-                raise RunLogError(f"{path}: not an MCAP file ({type(exc).__name__})") from None
-            out.truncated = True
-        except Exception as exc:  # zstd and struct errors on a torn chunk
-            if first:
-                raise RunLogError(f"{path}: not an MCAP file ({type(exc).__name__})") from None
-            out.truncated = True
+    reader = _RawReader(out, keep_cdr)
+    try:
+        out.truncated = not reader.walk(data, len(_MAGIC))
+    except Exception as exc:  # struct, zstd, lz4 and UTF-8 errors on a torn record too
+        if not reader.records:
+            raise RunLogError(f"{path}: not an MCAP file ({type(exc).__name__})") from None
+        out.truncated = True
     return out
 
 
