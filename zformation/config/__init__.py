@@ -62,7 +62,7 @@ from zformation.control.laws import AVOIDANCE_LAWS, LawParams
 from zformation.errors import ConfigError
 
 SECTIONS = ("scenario", "control", "world", "fleet", "robots", "obstacles", "network",
-            "runtime", "links", "formation", "viewer", "planner", "body")
+            "runtime", "links", "formation", "viewer", "log", "planner", "body")
 DEFAULT_RANGE = {"individual": 2.5, "consensus": 5.0}  # Table I: c for law (18) and (20)
 
 
@@ -215,6 +215,13 @@ class ViewerConfig:
 
 
 @dataclass(frozen=True)
+class LogConfig:
+    """What a batch run's log holds (zformation/sim/batch.py)."""
+
+    lean: bool = False  # truth, events, obstacles, plans, link reports: no states, no viewer
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """A planned reference p_r (beyond the paper; zformation.agent.planner)."""
 
@@ -237,6 +244,7 @@ class Config:
     links: LinksConfig = field(default_factory=LinksConfig)
     formation: FormationConfig = field(default_factory=FormationConfig)
     viewer: ViewerConfig = field(default_factory=ViewerConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     body: BodyConfig = field(default_factory=BodyConfig)
     # the [body] keys a [[robots]] entry overrides: (id, ((key, value), ...)), in id order
@@ -295,6 +303,7 @@ class Config:
             "runtime": _drop_none(asdict(self.runtime)),
             "links": self.links.to_dict(),
             "viewer": _drop_none(asdict(self.viewer)),
+            "log": asdict(self.log),
         }
         if self.formation.is_template:
             out["formation"] = _drop_none(asdict(self.formation))
@@ -443,6 +452,10 @@ _VIEWER: dict[str, Parser] = {
     "max_pairs": integer(0),
 }
 
+_LOG: dict[str, Parser] = {
+    "lean": boolean,
+}
+
 _PLANNER: dict[str, Parser] = {
     "kind": string(("none", "path")),
     "inflation": NON_NEGATIVE,
@@ -469,6 +482,7 @@ TABLES: dict[str, tuple[type, dict[str, Parser]]] = {
     "runtime": (RuntimeConfig, _RUNTIME),
     "formation": (FormationConfig, _FORMATION),
     "viewer": (ViewerConfig, _VIEWER),
+    "log": (LogConfig, _LOG),
     "planner": (PlannerConfig, _PLANNER),
     "body": (BodyConfig, _BODY),
 }
@@ -632,7 +646,8 @@ def parse_config(raw: dict) -> Config:
         runtime=parse_section(RuntimeConfig, raw.get("runtime", {}), "runtime", _RUNTIME),
         links=parse_links(raw.get("links")),
         formation=formation, body=body, body_overrides=overrides,
-        viewer=_viewer(raw.get("viewer", {}), control.rate))
+        viewer=_viewer(raw.get("viewer", {}), control.rate),
+        log=parse_section(LogConfig, raw.get("log", {}), "log", _LOG))
     _distinct_namespaces(config)
     cell = config.runtime.cell_side(control.interaction_range)
     if cell < control.interaction_range:

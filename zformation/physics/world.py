@@ -49,14 +49,21 @@ class World:
         sensor_range = self.config.world.sensor_range
         return self.obstacles.clearance(self.poses[:, :2], sensor_range) < sensor_range
 
-    def sense(self) -> list[Reading]:
-        """Every robot's sense at the current time (seeded noise when configured)."""
+    def sensed_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every robot's estimated pose (N, 3) and visible obstacles (N, K), as ``sense``
+        has them (the same seeded pose noise), as arrays: for the vectorised batch path."""
         visible = self.visible()
         w = self.config.world
         poses = self.poses.copy()
         if self._noisy_pose:
             poses[:, :2] += self._rng.normal(0.0, w.pose_noise, size=(len(poses), 2))
             poses[:, 2] += self._rng.normal(0.0, w.heading_noise, size=len(poses))
+        return poses, visible
+
+    def sense(self) -> list[Reading]:
+        """Every robot's sense at the current time (seeded noise when configured)."""
+        poses, visible = self.sensed_poses()
+        w = self.config.world
         out = []
         by_row: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
         for i in range(len(poses)):

@@ -19,13 +19,14 @@ import numpy as np
 
 from zformation.agent.planner import Reference, fleet_view
 from zformation.config import Config
+from zformation.control.geometry import Obstacle
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
 from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
-from zformation.net.cells import pose_cell
+from zformation.net.cells import Cell, pose_cell
 from zformation.net.messages import Event, State, Truth, encode_obstacles
 from zformation.net.plan_message import PlanMessage
 from zformation.physics.world import World
@@ -78,10 +79,11 @@ class _Fleet:
 
 def run_batch(config: Config, out: str | Path, local: bool = False,
               chunk_size: int = BATCH_CHUNK) -> BatchResult:
-    """Simulate `config` and write its run log to `out` (MCAP chunks of `chunk_size`)."""
+    """Simulate `config` and write its run log to `out` (MCAP chunks of `chunk_size`); a
+    lean log (``[log] lean``) holds no robot states and no viewer channels."""
     # the cores when robots see different things (noise, links) or when asked
     per_robot = local or config.world.obstacle_noise > 0.0 or not config.links.is_perfect
-    viewer = Viewer(config) if config.viewer.enabled else None
+    viewer = Viewer(config) if config.viewer.enabled and not config.log.lean else None
     with RunLogWriter(out, config.to_json(), chunk_size=chunk_size) as log:
         collisions = (_run_cores if per_robot else _run_fleet)(config, log, viewer)
     return BatchResult(Path(out), config.ticks, collisions)
@@ -89,8 +91,8 @@ def run_batch(config: Config, out: str | Path, local: bool = False,
 
 def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     """The world's and every robot's core on the in-memory bus; the log takes what the
-    recorder of a lockstep run would but the senses and commands, and every plan and
-    replan of the first robot (each robot plans alike)."""
+    recorder of a lockstep run would but the senses and commands (and, lean, the states),
+    and every plan and replan of the first robot (each robot plans alike)."""
     clock = SimClock()
     world = WorldCore(config, "lockstep", clock)
     robots = [RobotCore(config, rid, clock) for rid in config.ids]
@@ -98,6 +100,7 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     lead_cmd = keys.robot_key(config.scenario.name, lead.id, "cmd")
     plan_key = keys.world_key(config.scenario.name, "plan")
     planned = 1  # the world publishes the first plan
+    lean = config.log.lean
 
     def record(key: str, t: float, payload: bytes) -> None:
         nonlocal planned
@@ -106,7 +109,7 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
             for plan in reference.plans[planned:] if reference is not None else ():
                 log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
                 planned += 1
-        if key.endswith(("/sense", "/cmd")):
+        if key.endswith(("/sense", "/cmd")) or (lean and "/state/" in key):
             return
         t_ns = seconds_to_ns(t)
         log.write(key, t_ns, payload)
@@ -117,6 +120,34 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     return world.sim.monitor.count
 
 
+class _StateLog:
+    """Every robot's state of a tick into the log, on its cell's key (what the robots of a
+    lockstep run publish), from the fleet's arrays."""
+
+    def __init__(self, config: Config, log: RunLogWriter):
+        self.log, self.config = log, config
+        self.side = config.runtime.cell_side(config.control.interaction_range)
+        self.keys: dict[tuple[int, Cell], str] = {}
+        self.seen: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
+
+    def write(self, k: int, t: float, t_ns: int, poses: np.ndarray, visible: np.ndarray,
+              velocity: np.ndarray) -> None:
+        offset, side, fleet = self.config.control.offset, self.side, self.config.scenario.name
+        obstacles = self.config.obstacles
+        for rid, pose, row, v in zip(self.config.ids, poses.tolist(), visible,
+                                     velocity.tolist(), strict=True):
+            cell = pose_cell(pose, offset, side)
+            key = self.keys.get((rid, cell))
+            if key is None:
+                key = self.keys[rid, cell] = keys.state_key(fleet, rid, cell)
+            mask = row.tobytes()
+            seen = self.seen.get(mask)
+            if seen is None:
+                seen = self.seen[mask] = tuple(obstacles[j] for j in np.flatnonzero(row))
+            self.log.write(key, t_ns, State(rid, k, t, k + 1, tuple(pose), seen, tuple(v),
+                                            t).encode())
+
+
 def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     """The vectorised path: the world model and ``_Fleet``, every robot hearing every
     state of its cell window at once."""
@@ -125,8 +156,8 @@ def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     fleet_name = config.scenario.name
     dt = 1.0 / config.control.rate
     ids = config.ids
-    side = config.runtime.cell_side(config.control.interaction_range)
     fleet = _Fleet(config)
+    states = None if config.log.lean else _StateLog(config, log)
     plan_key, planned = keys.world_key(fleet_name, "plan"), 0  # plans logged so far
     log.write(keys.world_key(fleet_name, "obstacles"), 0, encode_obstacles(config.obstacles))
     if viewer:
@@ -134,22 +165,19 @@ def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     for k in range(config.ticks + 1):
         t = k * dt
         t_ns = seconds_to_ns(t)
-        truth = Truth(k, t, ids, tuple(map(tuple, world.poses)))
+        truth = Truth(k, t, ids, tuple(map(tuple, world.poses.tolist())))
         log.write(truth_key, t_ns, truth.encode())
         if viewer:
             write_log(log, viewer.truth(truth, t_ns))
         if k == config.ticks:
             break
-        senses = world.sense()
-        states = [State(rid, k, t, k + 1, tuple(s.pose.tolist()), s.obstacles,
-                        (float(fleet.velocity[n, 0]), float(fleet.velocity[n, 1])), t)
-                  for n, (rid, s) in enumerate(zip(ids, senses, strict=True))]
-        for rid, state in zip(ids, states, strict=True):
-            cell = pose_cell(state.pose, config.control.offset, side)
-            log.write(keys.state_key(fleet_name, rid, cell), t_ns, state.encode())
-        poses = np.array([s.pose for s in senses])
-        world.inputs = fleet.step(poses, np.array([s.visible for s in senses]),
-                                  world, t, [s.obstacles for s in senses])
+        poses, visible = world.sensed_poses()
+        if states is not None:
+            states.write(k, t, t_ns, poses, visible, fleet.velocity)
+        seen = None
+        if fleet.reference is not None:
+            seen = [tuple(config.obstacles[j] for j in np.flatnonzero(row)) for row in visible]
+        world.inputs = fleet.step(poses, visible, world, t, seen)
         for plan in fleet.reference.plans[planned:] if fleet.reference is not None else ():
             log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
             planned += 1
