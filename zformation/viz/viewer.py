@@ -22,6 +22,7 @@ than c, coloured by |d_ij − d*_ij|, the `max_edges` shortest) and trails, at `
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -109,6 +110,7 @@ class Viewer:
             "events": lambda event, log_time: [self.event(event, log_time)],
             "links": lambda report, log_time: [self.links(report, log_time)]}
         self.columns = {rid: n for n, rid in enumerate(config.ids)}
+        self.all_columns = np.arange(len(config.ids))
         self.frames = {rid: f"robot_{rid}" for rid in config.ids}
         self.tf_stride = _stride(c.rate, v.rate)
         self.scene_stride = _stride(c.rate, v.scene_rate)
@@ -147,13 +149,18 @@ class Viewer:
     def truth(self, truth: Truth, log_time: int) -> list[Out]:
         """What a tick's ground truth changes: transforms, plots, and at their rates the
         scene (and robots and world when the fleet or the goal changed)."""
+        if truth.ids == self.config.ids:  # the whole fleet, in column order: no lookups
+            ids, cols = truth.ids, self.all_columns
+            poses = np.array(truth.poses, dtype=float).reshape(-1, 3)
+        else:
+            kept = [(self.columns[i], i, p) for i, p in zip(truth.ids, truth.poses, strict=True)
+                    if i in self.columns]
+            ids = tuple(i for _, i, _ in kept)
+            cols = np.array([c for c, _, _ in kept], dtype=int)
+            poses = np.array([p for _, _, p in kept], dtype=float).reshape(-1, 3)
         xy = np.full((len(self.columns), 2), np.nan)
-        present = [(self.columns[i], i, p) for i, p in zip(truth.ids, truth.poses, strict=True)
-                   if i in self.columns]
-        for col, _, p in present:
-            xy[col] = p[:2]
+        xy[cols] = poses[:, :2]
         out = []
-        ids = tuple(i for _, i, _ in present)
         if ids != self.drawn_ids:
             out.append(self.robots(ids, log_time))
         if not ids:
@@ -162,17 +169,17 @@ class Viewer:
         if goal != self.drawn_goal:
             out.append(self.world(log_time, goal))
         if truth.tick % self.tf_stride == 0:
-            centre = xy[np.isfinite(xy[:, 0])].mean(axis=0)
-            poses = np.array([*(p for _, _, p in present), (centre[0], centre[1], 0.0)])
+            centre = (poses[:, :2] if cols is self.all_columns else xy[np.sort(cols)]).mean(
+                axis=0)  # over the columns in order, as before
             transforms = fg.frame_transforms(log_time, [*(self.frames[i] for i in ids),
-                                                        FLEET_FRAME], poses)
+                                                        FLEET_FRAME],
+                                             np.vstack([poses, (centre[0], centre[1], 0.0)]))
             out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": transforms})))
-            out += self._plots(truth, xy, centre, np.array(goal), log_time)
+            out += self._plots(truth, xy, centre, goal, log_time)
         if truth.tick % self.scene_stride == 0:
-            for (_, i, _), pt in zip(present, fg.points(xy[[c for c, _, _ in present]], 0.01),
-                                     strict=True):
+            for i, pt in zip(ids, fg.points(poses[:, :2], 0.01), strict=True):
                 self.trails[i].append(pt)
-            out.append(self._scene(xy, ids, log_time))
+            out.append(self._scene(xy, ids, cols, log_time))
         return out
 
     def event(self, event: Event, log_time: int) -> Out:
@@ -235,9 +242,9 @@ class Viewer:
         return Out("/viz/world", SCENE, log_time,
                    _json(fg.scene_update(entities, delete_all_at=log_time)))
 
-    def _scene(self, xy: np.ndarray, ids: tuple[int, ...], log_time: int) -> Out:
+    def _scene(self, xy: np.ndarray, ids: tuple[int, ...], cols: np.ndarray,
+               log_time: int) -> Out:
         """The neighbour graph (pairs closer than c) coloured by |d_ij − d*_ij|, and trails."""
-        cols = np.array([self.columns[i] for i in ids], dtype=int)
         pairs = cols[close_pairs(xy[cols], self.config.control.interaction_range)]
         d = np.linalg.norm(xy[pairs[:, 1]] - xy[pairs[:, 0]], axis=-1)
         keep = np.argsort(d, kind="stable")[:self.config.viewer.max_edges]
@@ -252,22 +259,24 @@ class Viewer:
             for i in ids if len(self.trails[i]) >= 2])
         return Out("/viz/scene", SCENE, log_time, _json(fg.scene_update([graph, trails])))
 
-    def _plots(self, truth: Truth, xy: np.ndarray, centre: np.ndarray, goal: np.ndarray,
-               log_time: int) -> list[Out]:
+    def _plots(self, truth: Truth, xy: np.ndarray, centre: np.ndarray,
+               goal: tuple[float, float], log_time: int) -> list[Out]:
         """d_ij of the judged pairs (as ``analyze`` computes them) and the formation
         around the barycentre `centre` of the robots present."""
         head = {"timestamp": fg.stamp(log_time), "t": truth.t, "tick": truth.tick}
-        d = np.linalg.norm(xy[self.pairs[:, 1]] - xy[self.pairs[:, 0]], axis=-1)
+        gap = xy[self.pairs[:, 1]] - xy[self.pairs[:, 0]]
+        d = np.sqrt(np.add.reduce(gap * gap, axis=-1))  # np.linalg.norm's, leaner
+        finite = np.isfinite(d)
         distances = dict(head)
-        distances.update({n: float(v) for n, v in zip(self.names, d, strict=True)
-                          if np.isfinite(v)})
+        distances.update(zip(self.names, d.tolist(), strict=True) if finite.all() else
+                         ((n, v) for n, v, f in zip(self.names, d.tolist(), finite, strict=True)
+                          if f))
+        cx, cy = centre.tolist()
         formation = dict(head)
-        formation.update(barycentre={"x": float(centre[0]), "y": float(centre[1])},
-                         goal={"x": float(goal[0]), "y": float(goal[1])},
-                         barycentre_error=float(np.linalg.norm(centre - goal)))
+        formation.update(barycentre={"x": cx, "y": cy}, goal={"x": goal[0], "y": goal[1]},
+                         barycentre_error=math.sqrt((cx - goal[0]) ** 2 + (cy - goal[1]) ** 2))
         if self.reference is None and truth.t >= self.config.scenario.settle_time - 1e-9:
             self.reference = d.copy()  # without a template: the shape at the settle time
-        finite = np.isfinite(d)
         if finite.any():
             formation["min_distance"] = float(d[finite].min())
             if self.reference is not None:
