@@ -35,7 +35,6 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -57,6 +56,7 @@ CDR_ENCODING, ROS2_SCHEMA_ENCODING = "cdr", "ros2msg"
 
 _MAGIC = b"\x89MCAP0\r\n"
 _MESSAGE = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log and publish time
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel, byte length of its entries
 
 
 class _McapWriter:
@@ -154,11 +154,14 @@ class _McapWriter:
                                     uncompressed_crc=zlib.crc32(data),
                                     uncompressed_size=len(data)))
         indexes_start = self._file.tell()
-        builder, offsets = RecordBuilder(), {}
-        for channel, flat in self._index.items():
-            offsets[channel] = indexes_start + builder.count
-            MessageIndex(channel, list(zip(flat[::2], flat[1::2], strict=True))).write(builder)
-        indexes = builder.end()
+        parts, offsets, at = [], {}, indexes_start
+        for channel, flat in self._index.items():  # MessageIndex records, packed at once
+            offsets[channel] = at
+            parts.append(_INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 8 * len(flat), channel,
+                                          8 * len(flat)))
+            parts.append(struct.pack(f"<{len(flat)}Q", *flat))
+            at += 15 + 8 * len(flat)
+        indexes = b"".join(parts)
         self._out(indexes)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end,
@@ -526,13 +529,17 @@ def truth_trajectory(raw: RawLog, fleet: str, last_tick: int) -> Trajectory | No
     if not by_tick:
         return None
     ticks = sorted(by_tick)
-    ids = tuple(sorted(set().union(*(by_tick[k][1].ids for k in ticks))))
-    column = {rid: n for n, rid in enumerate(ids)}
-    poses = np.full((len(ticks), len(ids), 3), np.nan)
-    for row, k in enumerate(ticks):
-        truth = by_tick[k][1]
-        cols = [column[i] for i in truth.ids]
-        poses[row, cols] = np.array(truth.poses).reshape(-1, 3)
+    truths = [by_tick[k][1] for k in ticks]
+    fleets = {truth.ids for truth in truths}
+    ids = tuple(sorted(set().union(*fleets)))
+    if fleets == {ids}:  # the whole fleet at every tick, in id order: one array
+        poses = np.array([truth.poses for truth in truths], dtype=float).reshape(
+            len(ticks), len(ids), 3)
+    else:
+        column = {rid: n for n, rid in enumerate(ids)}
+        poses = np.full((len(ticks), len(ids), 3), np.nan)
+        for row, truth in enumerate(truths):
+            poses[row, [column[i] for i in truth.ids]] = np.array(truth.poses).reshape(-1, 3)
     return (ticks, [by_tick[k][1].t for k in ticks], [by_tick[k][0] for k in ticks], ids,
             poses)
 
