@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     p.add_argument("--out", default=None, help="run log path (default runs/<name>-<time>.mcap)")
     p.add_argument("--plot", default=None, metavar="FIG.png", help="also write the figure")
+    p.add_argument("--lean", action="store_true",
+                   help="a lean log for studies: truth, events, obstacles, plans and link "
+                        "reports; no robot states, no viewer channels ([log] lean = true)")
 
     p = sub.add_parser("analyze", help="metrics of a run log")
     p.add_argument("run", help="RUN.mcap")
@@ -175,6 +178,8 @@ def default_run_path(name: str) -> Path:
 
 def foxglove_hint(config: Config, out: Path) -> str:
     """How to open the run log in Foxglove (or why it has nothing for it)."""
+    if config.log.lean:
+        return "a lean log ([log] lean = true): no viewer channels, nothing for Foxglove"
     if not config.viewer.enabled:
         return "viewer channels off ([viewer] enabled = false): nothing for Foxglove"
     return (f"to see the run: open {out} in Foxglove (Open local file; layout "
@@ -187,7 +192,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from zformation.runlog import read_run_log
     from zformation.sim.batch import run_batch
 
-    config = load_config(args.config, args.overrides)
+    config = load_config(args.config, [*args.overrides, *(["log.lean=true"] if args.lean else [])])
     out = Path(args.out) if args.out else default_run_path(config.scenario.name)
     started = time.perf_counter()
     run_batch(config, out)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -105,7 +106,7 @@ def compute_metrics(log: RunLog) -> Metrics:
     if config.obstacles:
         obstacles = ObstacleSet(config.obstacles)
         flat = np.nan_to_num(xy.reshape(-1, 2), nan=1e12)
-        clearance = obstacles.clearance(flat).reshape(len(times), len(ids), -1) - radius
+        clearance = obstacles.clearance(flat, math.inf).reshape(len(times), len(ids), -1) - radius
         clearance_min = float(np.min(clearance))
         near = np.min(clearance + radius, axis=(1, 2)) < config.control.d_obstacle
         window = near & settled
@@ -209,17 +210,23 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
-    smallest, onsets = float("inf"), 0
-    active: set[tuple[int, int]] = set()
-    for frame in np.nan_to_num(xy, nan=1e12):
-        pairs = close_pairs(frame, max(collide, 1e-9) * 4.0)
-        gaps = np.linalg.norm(frame[pairs[:, 0]] - frame[pairs[:, 1]], axis=1)
-        if len(gaps):
-            smallest = min(smallest, float(gaps.min()))
-        now = {tuple(p) for p, g in zip(pairs.tolist(), gaps, strict=True) if g < collide}
-        onsets += len(now - active)
-        active = now
-    return smallest, onsets
+    # every frame at once: one k-d tree over the frames stacked apart in z (no pair across
+    # two frames is nearer than `reach`), pairs (frame, i, j) keyed f·N² + i·N + j
+    reach = max(collide, 1e-9) * 4.0
+    frames = np.nan_to_num(xy, nan=1e12).reshape(-1, 2)
+    z = np.repeat(np.arange(len(xy)) * 2.0 * reach, n)[:, None]
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(np.hstack([frames, z])).query_pairs(reach, output_type="ndarray")
+    pairs = np.sort(pairs.reshape(-1, 2), axis=1)
+    gaps = np.linalg.norm(frames[pairs[:, 0]] - frames[pairs[:, 1]], axis=1)
+    near = gaps < reach
+    smallest = float(gaps[near].min()) if near.any() else float("inf")
+    hits = pairs[gaps < collide]
+    frame, i, j = hits[:, 0] // n, hits[:, 0] % n, hits[:, 1] % n
+    key = (frame * n + i) * n + j
+    onsets = np.count_nonzero((frame == 0) | ~np.isin(key - n * n, key))
+    return smallest, int(onsets)
 
 
 LINK_COUNTS = ("received", "dropped", "duplicated", "reordered", "corrupted")

@@ -303,8 +303,9 @@ class Config:
             "runtime": _drop_none(asdict(self.runtime)),
             "links": self.links.to_dict(),
             "viewer": _drop_none(asdict(self.viewer)),
-            "log": asdict(self.log),
         }
+        if self.log.lean:  # a full log's config as before [log] existed
+            out["log"] = asdict(self.log)
         if self.formation.is_template:
             out["formation"] = _drop_none(asdict(self.formation))
         if self.planner.kind != "none":
@@ -530,6 +531,7 @@ def _robots(raw: Any) -> tuple[tuple[RobotConfig, ...], Overrides]:
     if not isinstance(raw, list):
         raise ConfigError("robots", "must be an array of tables ([[robots]])")
     robots: list[RobotConfig] = []
+    seen: set[int] = set()
     overrides: dict[int, tuple[tuple[str, Any], ...]] = {}
     for k, item in enumerate(raw):
         name = f"robots[{k}]"
@@ -543,8 +545,9 @@ def _robots(raw: Any) -> tuple[tuple[RobotConfig, ...], Overrides]:
             parsed = _body(own, name)
             overrides[robot.id] = tuple((key, getattr(parsed, key)) for key in _BODY
                                         if key in own)
-        if any(r.id == robot.id for r in robots):
+        if robot.id in seen:
             raise ConfigError(f"robots[{k}].id", f"duplicate robot id {robot.id}")
+        seen.add(robot.id)
         robots.append(robot)
     return tuple(sorted(robots, key=lambda r: r.id)), tuple(sorted(overrides.items()))
 

@@ -64,9 +64,11 @@ class LawParams:
 
 
 def _sum_per_robot(i_idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Σ over the edges leaving each robot: values (E, 2) -> (N, 2)."""
-    out = np.zeros((n, 2))
-    np.add.at(out, i_idx, values)
+    """Σ over the edges leaving each robot: values (E, 2) -> (N, 2), added in edge order
+    (as ``np.add.at`` would, bit for bit, at a fraction of its cost on many edges)."""
+    out = np.empty((n, 2))
+    out[:, 0] = np.bincount(i_idx, values[:, 0], n)
+    out[:, 1] = np.bincount(i_idx, values[:, 1], n)
     return out
 
 
