@@ -94,10 +94,10 @@ def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
     if closest.shape[1] == 0:
         return np.zeros_like(p)
     z = closest - p[:, None, :]
-    in_range = valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2)
-    s = sigma_norm(z, params.epsilon)
-    phi = np.where(in_range, phi_beta(s, params.h, params.d_beta), 0.0)
-    return np.einsum("nk,nkc->nc", phi, sigma_gradient(z, params.epsilon))
+    rows, cols = np.nonzero(valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2))
+    z = z[rows, cols]  # the pairs of N_i^β only: a large fleet has few near an obstacle
+    phi = phi_beta(sigma_norm(z, params.epsilon), params.h, params.d_beta)
+    return _sum_per_robot(rows, phi[:, None] * sigma_gradient(z, params.epsilon), len(p))
 
 
 def navigation(p: np.ndarray, goal: np.ndarray, params: LawParams) -> np.ndarray:
