@@ -177,6 +177,50 @@ def test_own_reader_agrees(run_file, config):
     assert log.config == json.loads(config.to_json())
 
 
+def test_mcap_indexes_point_at_the_messages(long_run_file):
+    """The writer's own chunk and message indexes (no mcap Writer behind it): the mcap
+    package's seeking reader finds every message through them, in log-time order."""
+    from mcap.reader import SeekingReader
+
+    streamed, _ = read_all(long_run_file)
+    with open(long_run_file, "rb") as f:
+        reader = SeekingReader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(streamed)
+        assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 1
+        truth = [m.log_time for _, _, m in reader.iter_messages(topics=["zf/paper/world/truth"])]
+    assert truth == [round(k / 20.0 * 1e9) for k in range(401)]
+
+
+def test_lean_log_has_truth_and_events_and_the_same_metrics(run_file, config, tmp_path):
+    """[log] lean: no states and no viewer channels; the same truth, so the same metrics."""
+    lean = tmp_path / "lean.mcap"
+    result = run_cli("sim", str(FIG5), "--set", "scenario.duration=5", "--lean", "--out",
+                     str(lean))
+    assert result.returncode == 0, result.stderr
+    assert "lean log" in result.stdout
+    messages, metadata = read_all(lean)
+    topics = Counter(topic for topic, *_ in messages)
+    assert topics["zf/paper/world/truth"] == 101 and topics["zf/paper/world/events"] >= 1
+    assert not [t for t in topics if "/state/" in t or t.startswith(("/viz/", "/plot/"))]
+    assert json.loads(metadata["zformation.config"]["json"])["log"] == {"lean": True}
+    full = {t: [d for topic, _, _, d in read_all(run_file)[0] if topic == t]
+            for t in ("zf/paper/world/truth", "zf/paper/world/events")}
+    assert full == {t: [d for topic, _, _, d in messages if topic == t] for t in full}
+    lean_out = json.loads(run_cli("analyze", "--json", str(lean)).stdout)
+    full_out = json.loads(run_cli("analyze", "--json", str(run_file)).stdout)
+    assert lean_out == full_out
+
+
+def test_lean_key_is_checked(tmp_path):
+    result = run_cli("sim", str(FIG5), "--set", "log.leen=true", "--out",
+                     str(tmp_path / "x.mcap"))
+    assert result.returncode == 2
+    assert "log.leen" in result.stderr and "did you mean 'lean'" in result.stderr
+    result = run_cli("sim", str(FIG5), "--set", "log.lean=1", "--out", str(tmp_path / "x.mcap"))
+    assert result.returncode == 2 and "log.lean" in result.stderr
+
+
 # --- zformation analyze --------------------------------------------------------------------
 
 
