@@ -176,16 +176,16 @@ class _McapWriter:
         self._records(DataEnd(0))
         summary_start = self._file.tell()
         builder, offsets = RecordBuilder(), []
-        groups = ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
-                  (Opcode.STATISTICS, [Statistics(
-                      attachment_count=0, channel_count=len(self._channels),
-                      channel_message_counts={c: n for c, n in self._counts.items() if n},
-                      chunk_count=len(self._chunk_indexes), message_count=self._messages,
-                      message_end_time=self._end, message_start_time=self._start,
-                      metadata_count=len(self._metadata_indexes),
-                      schema_count=len(self._schemas))]),
-                  (Opcode.CHUNK_INDEX, self._chunk_indexes), (Opcode.ATTACHMENT_INDEX, []),
-                  (Opcode.METADATA_INDEX, self._metadata_indexes))
+        statistics = Statistics(
+            attachment_count=0, channel_count=len(self._channels),
+            channel_message_counts={c: n for c, n in self._counts.items() if n},
+            chunk_count=len(self._chunk_indexes), message_count=self._messages,
+            message_end_time=self._end, message_start_time=self._start,
+            metadata_count=len(self._metadata_indexes), schema_count=len(self._schemas))
+        groups: list[tuple[int, list[Any]]] = [
+            (Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
+            (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)]
         for opcode, records in groups:
             start = builder.count
             for record in records:
