@@ -212,6 +212,17 @@ def test_lean_log_has_truth_and_events_and_the_same_metrics(run_file, config, tm
     assert lean_out == full_out
 
 
+def test_lean_log_of_the_per_robot_path(tmp_path):
+    """Impaired links take the cores on the in-memory bus: lean there too."""
+    lean = tmp_path / "lean.mcap"
+    run_batch(load_config(FIG5, ["scenario.duration=2", "links.delay=0.05", "log.lean=true"]),
+              lean)
+    topics = Counter(topic for topic, *_ in read_all(lean)[0])
+    assert topics["zf/paper/world/truth"] == 41
+    assert not [t for t in topics if "/state/" in t or t.startswith(("/viz/", "/plot/"))]
+    assert read_run_log(lean).poses.shape == (41, 4, 3)
+
+
 def test_lean_key_is_checked(tmp_path):
     result = run_cli("sim", str(FIG5), "--set", "log.leen=true", "--out",
                      str(tmp_path / "x.mcap"))
