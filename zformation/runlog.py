@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import mmap
 import struct
 import zlib
 from collections.abc import Iterator
@@ -347,7 +348,7 @@ class _Torn(Exception):
     """A record that runs past the end of what holds it."""
 
 
-def _string(data: bytes, at: int) -> tuple[str, int]:
+def _string(data: bytes | mmap.mmap, at: int) -> tuple[str, int]:
     """The length-prefixed string at `at` and the offset after it."""
     end = at + 4 + _U32.unpack_from(data, at)[0]
     if end > len(data):
@@ -355,7 +356,7 @@ def _string(data: bytes, at: int) -> tuple[str, int]:
     return data[at + 4:end].decode(), end
 
 
-def _string_map(data: bytes, at: int) -> dict[str, str]:
+def _string_map(data: bytes | mmap.mmap, at: int) -> dict[str, str]:
     end = at + 4 + _U32.unpack_from(data, at)[0]
     at, out = at + 4, {}
     while at < end:
@@ -364,7 +365,7 @@ def _string_map(data: bytes, at: int) -> dict[str, str]:
     return out
 
 
-def _unchunk(data: bytes, at: int) -> bytes:
+def _unchunk(data: bytes | mmap.mmap, at: int) -> bytes:
     """The records of the chunk whose content starts at `at`, CRC-checked."""
     size, crc = _CHUNK_HEAD.unpack_from(data, at + 16)
     compression, at = _string(data, at + 28)
@@ -397,7 +398,7 @@ class _RawReader:
         self.cdr: set[int] = set()
         self.records = 0  # complete records read
 
-    def walk(self, data: bytes, at: int) -> bool:
+    def walk(self, data: bytes | mmap.mmap, at: int) -> bool:
         """Every record from `at` on; True at the footer, _Torn on a cut record."""
         wanted, size = self.wanted, len(data)
         while at + 9 <= size:
@@ -430,7 +431,7 @@ class _RawReader:
             raise _Torn
         return False
 
-    def _channel(self, data: bytes, at: int) -> None:
+    def _channel(self, data: bytes | mmap.mmap, at: int) -> None:
         channel, schema_id = struct.unpack_from("<HH", data, at)
         topic, at = _string(data, at + 4)
         encoding, _ = _string(data, at)
@@ -454,17 +455,19 @@ def read_raw(path: str | Path, keep_cdr: bool = False) -> RawLog:
     path = Path(path)
     if not path.is_file():
         raise RunLogError(f"{path}: no such file")
-    data = path.read_bytes()
-    if data[:len(_MAGIC)] != _MAGIC:
-        raise RunLogError(f"{path}: not an MCAP file (no MCAP magic)")
-    out = RawLog()
-    reader = _RawReader(out, keep_cdr)
-    try:
-        out.truncated = not reader.walk(data, len(_MAGIC))
-    except Exception as exc:  # struct, zstd, lz4 and UTF-8 errors on a torn record too
-        if not reader.records:
-            raise RunLogError(f"{path}: not an MCAP file ({type(exc).__name__})") from None
-        out.truncated = True
+    with open(path, "rb") as f:
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise RunLogError(f"{path}: not an MCAP file (no MCAP magic)")
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:  # paged in as read
+            out = RawLog()
+            reader = _RawReader(out, keep_cdr)
+            try:
+                out.truncated = not reader.walk(data, len(_MAGIC))
+            except Exception as exc:  # struct, zstd, lz4 and UTF-8 errors on a torn record
+                if not reader.records:
+                    raise RunLogError(
+                        f"{path}: not an MCAP file ({type(exc).__name__})") from None
+                out.truncated = True
     return out
 
 
