@@ -64,9 +64,11 @@ class LawParams:
 
 
 def _sum_per_robot(i_idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Σ over the edges leaving each robot: values (E, 2) -> (N, 2)."""
-    out = np.zeros((n, 2))
-    np.add.at(out, i_idx, values)
+    """Σ over the edges leaving each robot: values (E, 2) -> (N, 2), added in edge order
+    (as ``np.add.at`` would, bit for bit, at a fraction of its cost on many edges)."""
+    out = np.empty((n, 2))
+    out[:, 0] = np.bincount(i_idx, values[:, 0], n)
+    out[:, 1] = np.bincount(i_idx, values[:, 1], n)
     return out
 
 
@@ -92,10 +94,10 @@ def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
     if closest.shape[1] == 0:
         return np.zeros_like(p)
     z = closest - p[:, None, :]
-    in_range = valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2)
-    s = sigma_norm(z, params.epsilon)
-    phi = np.where(in_range, phi_beta(s, params.h, params.d_beta), 0.0)
-    return np.einsum("nk,nkc->nc", phi, sigma_gradient(z, params.epsilon))
+    rows, cols = np.nonzero(valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2))
+    z = z[rows, cols]  # the pairs of N_i^β only: a large fleet has few near an obstacle
+    phi = phi_beta(sigma_norm(z, params.epsilon), params.h, params.d_beta)
+    return _sum_per_robot(rows, phi[:, None] * sigma_gradient(z, params.epsilon), len(p))
 
 
 def navigation(p: np.ndarray, goal: np.ndarray, params: LawParams) -> np.ndarray:
