@@ -1,6 +1,8 @@
 """Floods (issue 20): a 4-robot run of paper_fig5 in the routed star while one
 client floods every fleet key it can reach (bench/flooder.py), with and without the
 router's shedding (zformation/net/shedding.py), beside the same run without a flood.
+With `--robots N`, the fleet is instead bench_runtime's grid of N robots (the soak's,
+bench/bench_soak.py).
 
 Reports per case: the run's wall time (the world's start to end status events), whether
 its truth equals the batch run's (1e-6 m), what the world and the robots refused, what
@@ -8,7 +10,7 @@ the flooder put, and the run's fastest tick and closest same-key states at the r
 (what LOCKSTEP_RATE must allow). Usage:
 
     python bench/bench_flood.py [--clock lockstep|realtime] [--duration 20] [--repeat 1] \
-        [--nice 0] [--out bench/results/flood.json]
+        [--nice 0] [--robots N] [--out bench/results/flood.json]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+from bench_runtime import scenario  # noqa: E402
 from machine import machine_facts  # noqa: E402
 
 from zformation.config import load_config  # noqa: E402
@@ -39,7 +42,14 @@ from zformation.runlog import read_raw, read_run_log  # noqa: E402
 from zformation.sim.batch import run_batch  # noqa: E402
 
 FIG5 = ROOT / "configs" / "paper_fig5.toml"
-IDS = (0, 1, 2, 3)
+Fleet = tuple[Path, str, tuple[int, ...]]  # config, scenario.name, robot ids
+
+
+def grid_fleet(robots: int, tmp: Path) -> Fleet:
+    """bench_runtime's grid of `robots` (2 m apart, consensus law) as a config file."""
+    path = tmp / "grid.toml"
+    path.write_text(scenario(robots, 20.0, free_port(), 2.0))  # duration and port: --set
+    return path, "bench", tuple(range(robots))
 
 
 def free_port() -> int:
@@ -70,7 +80,8 @@ def stop(procs: dict[str, subprocess.Popen]) -> None:
 
 
 def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
-             tmp: Path) -> dict:
+             tmp: Path, fleet: Fleet) -> dict:
+    config, fleet_name, ids = fleet
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     sets = ["--set", f"scenario.duration={duration:g}",
@@ -86,34 +97,34 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
 
     with files:
         files.callback(stop, procs)  # last: once every output file is closed
-        router = ["router", FIG5, *sets] if shed else ["router"]
+        router = ["router", config, *sets] if shed else ["router"]
         start("router", zf(*router, "--listen", ep))
         time.sleep(1.0)
-        start("recorder", zf("record", FIG5, "--out", out, *sets))
-        for rid in IDS:
-            start(f"robot{rid}", zf("robot", FIG5, "--id", rid, "--expect-recorder", "--json",
+        start("recorder", zf("record", config, "--out", out, *sets))
+        for rid in ids:
+            start(f"robot{rid}", zf("robot", config, "--id", rid, "--expect-recorder", "--json",
                                               *sets))
         if flood:
-            start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, "paper",
-                              ",".join(map(str, IDS)), str(10 * duration)],
+            start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, fleet_name,
+                              ",".join(map(str, ids)), str(10 * duration)],
                   preexec_fn=lambda: os.nice(nice))
-        start("world", zf("world", FIG5, "--clock", clock, "--expect-recorder",
+        start("world", zf("world", config, "--clock", clock, "--expect-recorder",
                           "--json", "--connect", ep, *sets))
         procs["world"].wait(timeout=1200)
-        for name in ("flooder", *(f"robot{rid}" for rid in IDS), "recorder"):
+        for name in ("flooder", *(f"robot{rid}" for rid in ids), "recorder"):
             if name in procs:
                 procs[name].wait(timeout=120)
     texts = {name: (tmp / f"{name}.out").read_text() for name in procs}
     world = {e["event"]: e for e in status_events(texts["world"]) if e.get("role") == "world"}
     robots = [next((e for e in status_events(texts[f"robot{rid}"]) if e.get("event") == "end"),
-                   {}) for rid in IDS]
+                   {}) for rid in ids]
     log = read_run_log(out)
     row = {"clock": clock, "flood": flood, "shed": shed, "nice": nice,
            "completed": world["end"]["completed"],
            "world_rejected": sum(world["end"]["rejected"].values()),
            "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
            "log": log}
-    row.update(tick_spacing(out))
+    row.update(tick_spacing(out, fleet_name))
     if flood:
         flooded = json.loads(texts["flooder"].strip().splitlines()[-1])
         row["flooder"] = {"total": flooded.get("total"), "seconds": flooded.get("seconds")}
@@ -129,15 +140,16 @@ def genuine(raw: dict, key: str, decode) -> list[tuple[float, object]]:
     return out
 
 
-def tick_spacing(path: Path) -> dict:
+def tick_spacing(path: Path, fleet_name: str) -> dict:
     """At the recorder: the run's wall time (its start event to its end event), its
     fastest tick (between two truths) and the closest two states of one robot (what a rate
     cap of a lockstep router must let by); the flood's forgeries left out."""
     raw = read_raw(path).messages
-    events = genuine(raw, "zf/paper/world/events", Event.decode)
+    events = genuine(raw, keys.world_key(fleet_name, "events"), Event.decode)
     start = next(t for t, e in events if e.kind == "start")
     end, detail = next((t, e.detail) for t, e in events if e.kind == "end")
-    truth = np.array([t for t, _ in genuine(raw, "zf/paper/world/truth", Truth.decode)])
+    truth = np.array([t for t, _ in genuine(raw, keys.world_key(fleet_name, "truth"),
+                                                Truth.decode)])
     closest = math.inf
     for key in raw:
         robot = keys.parse_robot_key(key)
@@ -158,16 +170,22 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--nice", type=int, default=0, help="the flooder's niceness")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--robots", type=int, default=None,
+                        help="bench_runtime's grid of N robots instead of paper_fig5")
     parser.add_argument("--out", default="bench/results/flood.json")
     args = parser.parse_args()
     facts = machine_facts(load_at_start=os.getloadavg())
-    config = load_config(FIG5, [f"scenario.duration={args.duration:g}"])
     with tempfile.TemporaryDirectory() as tmp:
-        batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
+        fleet = (grid_fleet(args.robots, Path(tmp)) if args.robots
+                 else (FIG5, "paper", (0, 1, 2, 3)))
+        if args.clock == "lockstep":  # what each run must equal
+            config = load_config(fleet[0], [f"scenario.duration={args.duration:g}"])
+            batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
         rows = []
         for _ in range(args.repeat):
             for flood, shed in ((False, True), (True, False), (True, True)):
-                row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp))
+                row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp),
+                               fleet)
                 log = row.pop("log")
                 row["equals_batch"] = None if args.clock == "realtime" else bool(
                     np.asarray(log.poses).shape == np.asarray(batch.poses).shape
@@ -178,7 +196,8 @@ def main() -> None:
     summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}":
                float(np.median([r[measure] for r in rows if (r["flood"], r["shed"]) == (f, s)]))
                for f, s in ((False, True), (True, False), (True, True))}
-    result = {"machine": facts, "clock": args.clock, "duration": args.duration, "rows": rows,
+    result = {"machine": facts, "clock": args.clock, "duration": args.duration,
+              "robots": len(fleet[2]), "fleet": fleet[1], "rows": rows,
               f"median_{measure}": summary}
     print(json.dumps(summary))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")

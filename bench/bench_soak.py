@@ -8,8 +8,12 @@ sense, or none; a skipped tick misses every robot's period), beside the world's 
 (its "end" event). Reports each process's RSS growth between 1/6 of the run (minute 5 of
 30) and its end, and the slopes of missed periods and p99 latency per minute.
 The log goes to a temporary directory, removed afterwards; only the JSON and figure stay.
-Usage: python bench/bench_soak.py [--robots 8] [--minutes 30] [--interval 5]
-       [--out bench/results/soak.json] [--figure docs/soak.png]
+`--find 4,8,12,16` first measures the largest fleet the machine holds in real time with
+under 1 % missed periods (bench_runtime's 60 s launches, one per size, to
+bench/results/soak_fleet.json); 16 here, the default.
+Usage: python bench/bench_soak.py [--robots 16] [--minutes 30] [--interval 5]
+       [--bucket 60] [--out bench/results/soak.json] [--figure docs/soak.png]
+       python bench/bench_soak.py --find 4,8,12,16,20,24 [--out bench/results/soak_fleet.json]
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_runtime import free_port, scenario  # noqa: E402
+from bench_runtime import free_port, launch, scenario, sizes  # noqa: E402
 from machine import machine_facts  # noqa: E402
 
 from zformation.net import keys  # noqa: E402
@@ -39,6 +43,7 @@ from zformation.runlog import read_raw  # noqa: E402
 
 FLEET = "bench"  # scenario.name of bench_runtime's config
 PERIOD = 0.05  # s: its control period (20 Hz)
+FLEET_OUT = "bench/results/soak_fleet.json"
 
 
 def proc_sample(pid: int) -> tuple[float, float] | None:
@@ -302,16 +307,42 @@ def report(result: dict) -> None:
                                              "worst_rss_growth")}), flush=True)
 
 
+def find_fleet(counts: tuple[int, ...], seconds: float) -> dict:
+    """bench_runtime's real-time launch of each fleet size; the largest under 1 % missed."""
+    rows = []
+    facts = machine_facts(cpu_model=cpu_model(), load_at_start=os.getloadavg())
+    for n in counts:
+        row = launch(n, "realtime", seconds)
+        row["missed_percent"] = (100 * row["missed_periods"] / row["commands_expected"]
+                                 if row.get("commands_expected") else None)
+        row["load_after"] = os.getloadavg()
+        print(f"{n:3d} robots: missed {row['missed_periods']} of {row['commands_expected']} "
+              f"periods, {row['skipped_ticks']} ticks skipped", flush=True)
+        rows.append(row)
+    held = [r["robots"] for r in rows if r["missed_percent"] is not None
+            and r["missed_percent"] < 1]
+    return {"machine": facts, "seconds": seconds, "rows": rows,
+            "largest_under_1_percent": max(held, default=None)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--robots", type=int, default=8)
+    parser.add_argument("--robots", type=int, default=16,
+                        help="the largest fleet held here (bench/results/soak_fleet.json)")
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--interval", type=float, default=5.0, help="s between /proc samples")
     parser.add_argument("--bucket", type=float, default=60.0,
                         help="s per row of missed periods and latency")
     parser.add_argument("--out", default="bench/results/soak.json")
     parser.add_argument("--figure", default="docs/soak.png")
+    parser.add_argument("--find", type=sizes, default=None, metavar="N,N,...",
+                        help="measure the largest fleet held instead (60 s launches)")
     args = parser.parse_args()
+    if args.find:
+        found = find_fleet(args.find, 60.0)
+        out = args.out if args.out != parser.get_default("out") else FLEET_OUT
+        Path(out).write_text(json.dumps(found, indent=1) + "\n")
+        return
     result = soak(args.robots, args.minutes, args.interval, args.bucket)
     report(result)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
