@@ -215,6 +215,20 @@ def slope(rows: list[dict], field: str) -> float | None:
     return float(np.polyfit(m, v, 1)[0])
 
 
+def series(run: dict) -> tuple[list[str], list[dict]]:
+    """The samples, compact for the JSON: each one's RSS and CPU lists in the order of the
+    returned process list (None where a process was not up)."""
+    pids = list(run["roles"])
+    out = []
+    for s in run["samples"]:
+        got = [s["processes"].get(str(pid)) for pid in pids]
+        out.append({"t": round(s["t"], 2),
+                    "rss_mib": [round(g["rss_mib"], 2) if g else None for g in got],
+                    "cpu_percent": [round(g["cpu_percent"], 1) if g and g["cpu_percent"]
+                                    is not None else None for g in got]})
+    return [run["roles"][pid] for pid in pids], out
+
+
 def figure(result: dict, path: Path) -> None:
     import matplotlib
 
@@ -225,9 +239,9 @@ def figure(result: dict, path: Path) -> None:
     start, end = result["world_span_s"]
     colours = {"router": "C0", "world": "C1", "recorder": "C2", "launch": "C4"}
     labelled = set()
-    for pid, role in result["roles"].items():
-        pts = [(s["t"], s["processes"][pid]["rss_mib"]) for s in result["samples"]
-               if pid in s["processes"] and start <= s["t"] <= end]
+    for k, role in enumerate(result["sampled"]):
+        pts = [(s["t"], s["rss_mib"][k]) for s in result["samples"]
+               if s["rss_mib"][k] is not None and start <= s["t"] <= end]
         if not pts:
             continue
         t, rss = np.array(pts).T
@@ -281,6 +295,7 @@ def soak(robots: int, minutes: float, interval: float, bucket: float) -> dict:
     whole = [r for r in rows if (r["minute"] * 60 + bucket) <= minutes * 60 + 1e-6]
     after = whole[max(1, len(whole) // 6):]  # the first sixth (start-up) out of the slopes
     procs = growth(run, span)
+    sampled, samples = series(run)
     return {"machine": facts, "robots": robots, "minutes": minutes, "interval_s": interval,
             "bucket_s": bucket, "launch_status": run["code"], "log": log,
             "world_span_s": span, "totals": totals, "processes": procs,
@@ -289,8 +304,7 @@ def soak(robots: int, minutes: float, interval: float, bucket: float) -> dict:
                 "from_minute": after[0]["minute"] if after else None,
                 "missed_percent_per_min": slope(after, "missed_percent"),
                 "latency_p99_ms_per_min": slope(after, "latency_p99_ms")},
-            "rows": whole, "roles": {str(pid): role for pid, role in run["roles"].items()},
-            "samples": run["samples"]}
+            "rows": whole, "sampled": sampled, "samples": samples}
 
 
 def report(result: dict) -> None:
