@@ -81,7 +81,8 @@ class Sampler(threading.Thread):
                 share = (100 * (cpu - before[0]) / (now - before[1])) if before else None
                 self.last[pid] = (cpu, now)
                 row[str(pid)] = {"rss_mib": rss, "cpu_percent": share}
-            self.samples.append({"t": now - self.t0, "processes": row})
+            self.samples.append({"t": now - self.t0, "load": os.getloadavg()[0],
+                                 "processes": row})
 
 
 def run_fleet(n: int, minutes: float, interval: float, tmp: Path) -> dict:
@@ -222,7 +223,7 @@ def series(run: dict) -> tuple[list[str], list[dict]]:
     out = []
     for s in run["samples"]:
         got = [s["processes"].get(str(pid)) for pid in pids]
-        out.append({"t": round(s["t"], 2),
+        out.append({"t": round(s["t"], 2), "load": round(s["load"], 2),
                     "rss_mib": [round(g["rss_mib"], 2) if g else None for g in got],
                     "cpu_percent": [round(g["cpu_percent"], 1) if g and g["cpu_percent"]
                                     is not None else None for g in got]})
@@ -296,6 +297,10 @@ def soak(robots: int, minutes: float, interval: float, bucket: float) -> dict:
     after = whole[max(1, len(whole) // 6):]  # the first sixth (start-up) out of the slopes
     procs = growth(run, span)
     sampled, samples = series(run)
+    for r in whole:  # the machine's load average (1 min) over the row: other jobs show
+        loads = [s["load"] for s in samples
+                 if 0 <= s["t"] - span[0] - 60 * r["minute"] < bucket]
+        r["load_1min_mean"] = float(np.mean(loads)) if loads else None
     return {"machine": facts, "robots": robots, "minutes": minutes, "interval_s": interval,
             "bucket_s": bucket, "launch_status": run["code"], "log": log,
             "world_span_s": span, "totals": totals, "processes": procs,
