@@ -261,6 +261,9 @@ def figure(result: dict, path: Path) -> None:
     mid = [r["minute"] + width / 2 for r in rows]
     b.bar(mid, [r["missed_percent"] for r in rows], width=0.8 * width, color="C3")
     b.set_ylabel("missed periods [%]")
+    load = b.twinx()  # the machine is shared: its load beside the misses
+    load.plot(mid, [r["load_1min_mean"] for r in rows], "k.-", lw=0.8, ms=3)
+    load.set_ylabel("load average (1 min)")
     c.plot(mid, [r["latency_p99_ms"] for r in rows], "o-", ms=3, label="p99")
     c.plot(mid, [r["latency_p50_ms"] for r in rows], "s-", ms=3, label="p50")
     c.set_ylabel("sense → command [ms]\n(at the recorder)")
