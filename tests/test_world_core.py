@@ -21,6 +21,7 @@ from zformation.cores.world_core import (
     SHARING_WINDOW,
     TAIL_MOST,
     TAIL_QUIET,
+    Latencies,
     Put,
     WorldCore,
     sense_phases,
@@ -515,6 +516,21 @@ def test_realtime_truth_comes_before_the_tick_senses_and_physics_at_world_rate()
     assert end["commands_expected"] == 16 and end["missed_periods"] == 0
     assert end["skipped_ticks"] == 0 and end["latency"]["count"] == 16
     assert end["latency"]["p50"] == pytest.approx(0.004)
+
+
+def test_latencies_keep_bounded_bins_and_numpy_percentiles_within_one_percent():
+    # a 30-minute 16-robot run's 576,000 latencies once grew the world by ~18 MiB as a list
+    samples = np.random.default_rng(1).lognormal(math.log(0.01), 1.0, 100_000)
+    lat = Latencies()
+    for s in samples:
+        lat.add(float(s))
+    assert len(lat.bins) < 1_000 and lat.count == samples.size and lat.max == samples.max()
+    for q in (50, 99):
+        assert lat.percentile(q) == pytest.approx(np.percentile(samples, q), rel=0.01)
+    few = Latencies()
+    for s in (0.003, 0.5, 0.01):
+        few.add(s)
+    assert few.percentile(99) == pytest.approx(np.percentile([0.003, 0.5, 0.01], 99))
 
 
 def test_realtime_commands_are_held_as_they_come():

@@ -50,6 +50,9 @@ RESEND_MAX = 4.0  # ... and the wait doubles up to this within a tick
 SHARING_WINDOW = 0.5  # s of listening to the states before leaving a silent member out
 TAIL_QUIET = 0.2  # s: after the last tick the "end" event waits until no message was refused
 TAIL_MOST = 2.0  # for this long (at most this long): a flood's queued tail is counted too
+LATENCY_FLOOR = 1e-6  # s: the lower edge of the first latency bin (below it: that bin)
+LATENCY_RATIO = 1.01  # between latency bins' edges: at most about 1,600 bins up to 10 s
+LOG_RATIO = math.log(LATENCY_RATIO)
 
 
 @dataclass(frozen=True)
@@ -497,6 +500,42 @@ class LockstepWorld:
         return out + self._start_tick()
 
 
+class Latencies:
+    """Sense → command latencies in geometric bins (edges LATENCY_RATIO apart from
+    LATENCY_FLOOR), each with its count and sum: memory bounded however long the run
+    (a list of every sample grew a 16-robot world by about 0.6 MiB a minute); a percentile
+    is the mean of the samples in its bin, within 1 % of numpy's; count and max exact."""
+
+    def __init__(self) -> None:
+        self.bins: dict[int, tuple[int, float]] = {}  # bin -> (count, sum)
+        self.count, self.max = 0, 0.0
+
+    def add(self, seconds: float) -> None:
+        b = int(math.log(max(seconds, LATENCY_FLOOR) / LATENCY_FLOOR) / LOG_RATIO)
+        count, total = self.bins.get(b, (0, 0.0))
+        self.bins[b] = (count + 1, total + seconds)
+        self.count += 1
+        self.max = max(self.max, seconds)
+
+    def percentile(self, q: float) -> float:
+        """numpy's linear percentile (rank q / 100 · (count − 1)), each sample taken as the
+        mean of its bin."""
+        rank = q / 100 * (self.count - 1)
+        low = math.floor(rank)
+        a, b = self._sample(low), self._sample(min(low + 1, self.count - 1))
+        return a + (rank - low) * (b - a)
+
+    def _sample(self, index: int) -> float:
+        """The mean of the bin holding the index-th smallest sample."""
+        seen = 0
+        for b in sorted(self.bins):
+            count, total = self.bins[b]
+            seen += count
+            if seen > index:
+                break
+        return total / count
+
+
 class RealTimeWorld:
     """Physics at the world rate on the monotonic clock; each robot's sense at its phase in
     every control period, from the latest physics step; commands held as they come."""
@@ -515,7 +554,7 @@ class RealTimeWorld:
         self.last_command_at: dict[int, float] = {}
         self.stopped_by_watchdog: set[int] = set()
         self.sent_at: dict[tuple[int, int], float] = {}  # (id, tick) -> sense sent
-        self.latency: list[float] = []  # sense -> command, seconds
+        self.latency = Latencies()  # sense -> command, seconds
         self.expected = 0  # senses sent, each wanting a command within its period
         self.on_time = 0  # commands that came within a period of their sense
         self.skipped = 0  # ticks without senses, the world being a period late
@@ -532,7 +571,7 @@ class RealTimeWorld:
         now = core.clock.monotonic()
         sent = self.sent_at.pop((cmd.id, cmd.tick), None)
         if sent is not None:
-            self.latency.append(now - sent)
+            self.latency.add(now - sent)
             if now - sent < core.dt:  # before this robot's next sense
                 self.on_time += 1
         core.world.inputs[core.world.index(cmd.id)] = cmd.cmd
@@ -626,12 +665,11 @@ class RealTimeWorld:
 
     def timing(self) -> dict:
         """Sense → command latency percentiles [s] and missed control periods."""
-        if not self.latency:
+        lat = self.latency
+        if not lat.count:
             return {}
-        lat = np.array(self.latency)
-        return {"latency": {"p50": float(np.percentile(lat, 50)),
-                            "p99": float(np.percentile(lat, 99)), "max": float(lat.max()),
-                            "count": len(lat)},
+        return {"latency": {"p50": lat.percentile(50), "p99": lat.percentile(99),
+                            "max": lat.max, "count": lat.count},
                 "commands_expected": self.expected,
                 "missed_periods": self.expected - self.on_time,
                 "skipped_ticks": self.skipped}
