@@ -1,6 +1,8 @@
 """Floods (issue 20): a 4-robot run of paper_fig5 in the routed star while one
 client floods every fleet key it can reach (bench/flooder.py), with and without the
 router's shedding (zformation/net/shedding.py), beside the same run without a flood.
+With `--robots N`, the fleet is instead bench_runtime's grid of N robots (the soak's,
+bench/bench_soak.py).
 
 Reports per case: the run's wall time (the world's start to end status events), whether
 its truth equals the batch run's (1e-6 m), what the world and the robots refused, what
@@ -12,7 +14,7 @@ and its flood, and each row counts the forgeries that reached the recorder, per 
 Usage:
 
     python bench/bench_flood.py [--clock lockstep|realtime] [--duration 20] [--repeat 1] \
-        [--nice 0] [--tls] [--out bench/results/flood.json]
+        [--nice 0] [--robots N] [--tls] [--out bench/results/flood.json]
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
+from bench_runtime import scenario  # noqa: E402
 from machine import machine_facts  # noqa: E402
 
 from zformation.config import load_config  # noqa: E402
@@ -43,8 +46,15 @@ from zformation.runlog import read_raw, read_run_log  # noqa: E402
 from zformation.sim.batch import run_batch  # noqa: E402
 
 FIG5 = ROOT / "configs" / "paper_fig5.toml"
-IDS = (0, 1, 2, 3)
 FLOODER_ID = 1  # with --tls, the robot whose certificate the flooder holds
+Fleet = tuple[Path, str, tuple[int, ...]]  # config, scenario.name, robot ids
+
+
+def grid_fleet(robots: int, tmp: Path) -> Fleet:
+    """bench_runtime's grid of `robots` (2 m apart, consensus law) as a config file."""
+    path = tmp / "grid.toml"
+    path.write_text(scenario(robots, 20.0, free_port(), 2.0))  # duration and port: --set
+    return path, "bench", tuple(range(robots))
 
 
 def free_port() -> int:
@@ -77,10 +87,10 @@ def stop(procs: dict[str, subprocess.Popen]) -> None:
 class Tls:
     """Throwaway certificates for the fleet and each node's Zenoh config file."""
 
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, ids: tuple[int, ...]):
         self.dir = tmp / "tls"
         subprocess.run(["bash", str(ROOT / "deploy" / "tls" / "make_certs.sh"), str(self.dir),
-                        "localhost", *map(str, IDS)], check=True, capture_output=True)
+                        "localhost", *map(str, ids)], check=True, capture_output=True)
 
     def router(self, endpoint: str) -> Path:
         import zenoh
@@ -109,7 +119,8 @@ class Tls:
 
 
 def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
-             tmp: Path, tls: Tls | None = None) -> dict:
+             tmp: Path, fleet: Fleet, tls: Tls | None = None) -> dict:
+    config, fleet_name, ids = fleet
     port = free_port()
     ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
     sets = ["--set", f"scenario.duration={duration:g}",
@@ -128,36 +139,36 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
 
     with files:
         files.callback(stop, procs)  # last: once every output file is closed
-        router = ["router", FIG5, *sets] if shed else ["router"]
+        router = ["router", config, *sets] if shed else ["router"]
         tls_router = ["--zenoh-config", tls.router(ep)] if tls else []
         start("router", zf(*router, "--listen", ep, *tls_router))
         time.sleep(1.0)
-        start("recorder", zf("record", FIG5, "--out", out, *sets, *node("recorder")))
-        for rid in IDS:
-            start(f"robot{rid}", zf("robot", FIG5, "--id", rid, "--expect-recorder", "--json",
+        start("recorder", zf("record", config, "--out", out, *sets, *node("recorder")))
+        for rid in ids:
+            start(f"robot{rid}", zf("robot", config, "--id", rid, "--expect-recorder", "--json",
                                     *sets, *node(f"robot-{rid}")))
         if flood:
             identity = [str(tls.node(f"robot-{FLOODER_ID}", ep))] if tls else []
-            start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, "paper",
-                              ",".join(map(str, IDS)), str(10 * duration), *identity],
+            start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, fleet_name,
+                              ",".join(map(str, ids)), str(10 * duration), *identity],
                   preexec_fn=lambda: os.nice(nice))
-        start("world", zf("world", FIG5, "--clock", clock, "--expect-recorder",
+        start("world", zf("world", config, "--clock", clock, "--expect-recorder",
                           "--json", "--connect", ep, *sets, *node("world")))
         procs["world"].wait(timeout=1200)
-        for name in ("flooder", *(f"robot{rid}" for rid in IDS), "recorder"):
+        for name in ("flooder", *(f"robot{rid}" for rid in ids), "recorder"):
             if name in procs:
                 procs[name].wait(timeout=120)
     texts = {name: (tmp / f"{name}.out").read_text() for name in procs}
     world = {e["event"]: e for e in status_events(texts["world"]) if e.get("role") == "world"}
     robots = [next((e for e in status_events(texts[f"robot{rid}"]) if e.get("event") == "end"),
-                   {}) for rid in IDS]
+                   {}) for rid in ids]
     log = read_run_log(out)
     row = {"clock": clock, "flood": flood, "shed": shed, "nice": nice,
            "completed": world["end"]["completed"],
            "world_rejected": sum(world["end"]["rejected"].values()),
            "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
            "log": log, "forged_at_recorder": forgeries(out)}
-    row.update(tick_spacing(out))
+    row.update(tick_spacing(out, fleet_name))
     if flood:
         flooded = json.loads(texts["flooder"].strip().splitlines()[-1])
         row["flooder"] = {"total": flooded.get("total"), "seconds": flooded.get("seconds")}
@@ -195,15 +206,16 @@ def forgeries(path: Path) -> dict[str, int]:
     return counts
 
 
-def tick_spacing(path: Path) -> dict:
+def tick_spacing(path: Path, fleet_name: str) -> dict:
     """At the recorder: the run's wall time (its start event to its end event), its
     fastest tick (between two truths) and the closest two states of one robot (what a rate
     cap of a lockstep router must let by); the flood's forgeries left out."""
     raw = read_raw(path).messages
-    events = genuine(raw, "zf/paper/world/events", Event.decode)
+    events = genuine(raw, keys.world_key(fleet_name, "events"), Event.decode)
     start = next(t for t, e in events if e.kind == "start")
     end, detail = next((t, e.detail) for t, e in events if e.kind == "end")
-    truth = np.array([t for t, _ in genuine(raw, "zf/paper/world/truth", Truth.decode)])
+    truth = np.array([t for t, _ in genuine(raw, keys.world_key(fleet_name, "truth"),
+                                                Truth.decode)])
     closest = math.inf
     for key in raw:
         robot = keys.parse_robot_key(key)
@@ -228,21 +240,26 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--nice", type=int, default=0, help="the flooder's niceness")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--robots", type=int, default=None,
+                        help="bench_runtime's grid of N robots instead of paper_fig5")
     parser.add_argument("--tls", action="store_true",
                         help="mutual TLS and the ACL; the flooder authenticates as robot 1")
     parser.add_argument("--out", default="bench/results/flood.json")
     args = parser.parse_args()
     facts = machine_facts(load_at_start=os.getloadavg())
-    config = load_config(FIG5, [f"scenario.duration={args.duration:g}"])
     with tempfile.TemporaryDirectory() as tmp:
-        batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
-        tls = Tls(Path(tmp)) if args.tls else None
+        fleet = (grid_fleet(args.robots, Path(tmp)) if args.robots
+                 else (FIG5, "paper", (0, 1, 2, 3)))
+        if args.clock == "lockstep":  # what each run must equal
+            config = load_config(fleet[0], [f"scenario.duration={args.duration:g}"])
+            batch = read_run_log(run_batch(config, Path(tmp) / "batch.mcap").path)
+        tls = Tls(Path(tmp), fleet[2]) if args.tls else None
         cases = CASES_TLS if tls else CASES
         rows = []
         for _ in range(args.repeat):
             for flood, shed in cases:
                 row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp),
-                               tls)
+                               fleet, tls)
                 log = row.pop("log")
                 row["equals_batch"] = None if args.clock == "realtime" else bool(
                     np.asarray(log.poses).shape == np.asarray(batch.poses).shape
@@ -254,7 +271,7 @@ def main() -> None:
                float(np.median([r[measure] for r in rows if (r["flood"], r["shed"]) == (f, s)]))
                for f, s in cases}
     result = {"machine": facts, "clock": args.clock, "duration": args.duration,
-              "tls": args.tls, "rows": rows,
+              "robots": len(fleet[2]), "fleet": fleet[1], "tls": args.tls, "rows": rows,
               f"median_{measure}": summary}
     print(json.dumps(summary))
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
