@@ -147,7 +147,7 @@ def main() -> None:
     codes = {"current": None, **({"baseline": args.baseline} if args.baseline else {})}
     modes = ("full", "lean") if args.whole else (None,)
     plan = [("vectorised", n, 60.0 if n <= 64 else 20.0 if n <= 256 else 10.0, mode)
-            for n in map(int, args.sizes.split(",")) for mode in modes]
+            for n in map(int, filter(None, args.sizes.split(","))) for mode in modes]
     plan += [("per-robot", n, 60.0 if n <= 4 else 20.0 if n <= 16 else 5.0, mode)
              for n in map(int, filter(None, args.per_robot_sizes.split(",")))
              for mode in modes]
