@@ -196,6 +196,7 @@ class RuntimeConfig:
     cell_size: float | None = None  # None: control.interaction_range
     cell_margin: float = 1.0
     lockstep_timeout: float = 10.0
+    recorder_backlog: float = 64.0  # MiB the recorder holds unwritten; beyond, it drops
 
     def cell_side(self, interaction_range: float) -> float:
         """Side of the state keys' cells [m]: at least c, so that a window hears N_i^α."""
@@ -432,6 +433,7 @@ _RUNTIME: dict[str, Parser] = {
     "cell_size": POSITIVE,
     "cell_margin": NON_NEGATIVE,
     "lockstep_timeout": POSITIVE,
+    "recorder_backlog": POSITIVE,
 }
 
 _VIEWER: dict[str, Parser] = {

@@ -106,6 +106,12 @@ def sync_key(fleet: str) -> str:
     return f"zf/{fleet}/recorder/sync"
 
 
+def recorder_drops_key(fleet: str) -> str:
+    """zf/<fleet>/recorder/drops: a channel of the run log only (nobody publishes on it),
+    the recorder's "dropped" events, one per episode of a full backlog."""
+    return f"zf/{fleet}/recorder/drops"
+
+
 def run_key(fleet: str, leaf: str) -> str:
     """zf/<fleet>/run/<leaf>: the run's start ("start"), served to robots with a ROS 2
     body, which have no world to pace them."""
