@@ -34,7 +34,8 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str,
     there as clients, and the world, unless told where to connect, is a router for them
     (`launch` starts a router of its own instead, and the world connects to it). In peer
     mode the others also listen on loopback so that robots exchange states directly.
-    Multicast scouting is off unless a given Zenoh config file turns it on.
+    Multicast scouting and shared memory are off unless a given Zenoh config file turns
+    them on.
     """
     for key, values in (("--connect", options.connect), ("--listen", options.listen)):
         for value in values:
@@ -48,6 +49,10 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str,
     else:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")
+        # No shared memory: Zenoh 1.x gives each session a 16 MiB pool for payloads of 3 KiB
+        # or more, which every receiver on the host maps; the recorder of 64 robots had 1.1
+        # GiB of them resident, a robot 47 MiB, for messages of a few KiB.
+        config.insert_json5("transport/shared_memory/enabled", "false")
     file_mode = json.loads(config.get_json("mode")) if path else None
     mode = "router" if role == "router" else (options.mode or file_mode or network.mode)
     if role == "world" and mode == "client" and not (options.connect or network.connect):
