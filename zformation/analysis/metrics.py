@@ -16,7 +16,8 @@ import numpy as np
 from zformation.config import Config, parse_config
 from zformation.control.geometry import ObstacleSet
 from zformation.control.pairs import close_pairs
-from zformation.net.messages import MessageError, is_counts
+from zformation.net import keys
+from zformation.net.messages import Event, MessageError, is_counts
 from zformation.net.plan_message import PlanMessage
 from zformation.runlog import STATES, TRUTH, RunLog
 
@@ -45,6 +46,7 @@ class Metrics:
     links: dict[str, dict] | None = None  # "j->i": the last /links diagnostics of that link
     rejected: dict[str, dict[str, int]] | None = None  # process -> reason -> messages
     poses_from: str = TRUTH  # "truth", or "states": the robots' shared poses (no truth)
+    dropped: dict | None = None  # what the recorder dropped, its backlog full (None: nothing)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -133,7 +135,8 @@ def compute_metrics(log: RunLog) -> Metrics:
         plans=plan_lines(log),
         links=link_diagnostics(log),
         rejected=rejections(log),
-        poses_from=log.source)
+        poses_from=log.source,
+        dropped=recorder_drops(log))
 
 
 def time_to_goal(times: np.ndarray, barycentre: np.ndarray, goal: np.ndarray) -> float | None:
@@ -177,6 +180,37 @@ def rejections(log: RunLog) -> dict[str, dict[str, int]] | None:
             out["recorder"] = recorder
     out = {name: counts for name, counts in sorted(out.items()) if sum(counts.values())}
     return out or None
+
+
+def recorder_drops(log: RunLog) -> dict | None:
+    """What the recorder dropped, its backlog full, as its metadata says: messages of
+    received, bytes, by topic (keys.TOPICS leaf, "other" for the rest) and by key; and its
+    "dropped" events (zf/<fleet>/recorder/drops): each episode's t [s], messages, span [s].
+    None if it dropped nothing (or the log predates the count)."""
+    meta = log.raw.metadata.get("zformation.recorder", {})
+    try:
+        dropped, by_key = int(meta["dropped"]), json.loads(meta["dropped_keys"])
+        received, size = int(meta["received"]), int(meta["dropped_bytes"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not dropped or not is_counts(by_key):
+        return None
+    topics: dict[str, int] = {}
+    for key, count in by_key.items():
+        topic = keys.parse_key(key)
+        leaf = topic.leaf if topic is not None else "other"
+        topics[leaf] = topics.get(leaf, 0) + count
+    episodes = []
+    for _, data in log.raw.messages.get(keys.recorder_drops_key(log.fleet), []):
+        with contextlib.suppress(MessageError):
+            event = Event.decode(data)
+            detail = event.detail
+            if event.kind == "dropped" and all(isinstance(detail.get(k), int) for k in
+                                               ("messages", "from_ns", "to_ns")):
+                episodes.append({"t": event.t, "messages": detail["messages"],
+                                 "seconds": (detail["to_ns"] - detail["from_ns"]) / 1e9})
+    return {"messages": dropped, "received": received, "bytes": size,
+            "topics": dict(sorted(topics.items())), "keys": by_key, "episodes": episodes}
 
 
 def link_diagnostics(log: RunLog) -> dict[str, dict] | None:
@@ -276,6 +310,13 @@ def format_summary(m: Metrics) -> str:
                      else f"{1e3 * st['delay_mean']:.0f}±{1e3 * st['delay_std']:.0f}")
             lines.append(f"  {name}: {received}, {dropped:.1f} %, {st.get('duplicated')}, "
                          f"{st.get('reordered')}, {st.get('corrupted')}, {delay}, {ages}")
+    if m.dropped:
+        d = m.dropped
+        lines.append(f"recorder dropped {d['messages']} of {d['received']} messages "
+                     f"({d['bytes']} bytes), its backlog full, in {len(d['episodes'])} "
+                     f"episode(s)" + "".join(f"; at t = {e['t']:.2f} s, {e['messages']} over "
+                                             f"{e['seconds']:.2f} s" for e in d["episodes"][:5])
+                     + "; by topic " + ", ".join(f"{k} {n}" for k, n in d["topics"].items()))
     for name, counts in (m.rejected or {}).items():
         lines.append(f"messages rejected by {name}: {sum(counts.values())} "
                      + ", ".join(f"{reason} {n}" for reason, n in counts.items()))
