@@ -511,7 +511,7 @@ class RealTimeWorld:
         self.step = 0  # the physics step under way in the tick
         self.skipping = False  # this tick is a period late: skipped at the next call
         self.due: list[int] = []  # robots still to sense this tick, in phase order
-        self.readings: list[Reading] | None = None  # of this physics step, once needed
+        self.readings: dict[int, Reading] | None = None  # this physics step's, once needed
         self.last_command_at: dict[int, float] = {}
         self.stopped_by_watchdog: set[int] = set()
         self.sent_at: dict[tuple[int, int], float] = {}  # (id, tick) -> sense sent
@@ -570,13 +570,14 @@ class RealTimeWorld:
         if self.skipping:
             return self._skip_tick()
         if self._sense_due() is not None:
+            if self.readings is None:
+                self.readings = self._readings()
             rid = self.due.pop(0)
             if rid not in core.alive:
                 return []
-            self.readings = self.readings or core.world.sense()
             self.sent_at[(rid, core.tick)] = core.clock.monotonic()
             self.expected += 1
-            return [core.sense(rid, self.readings[core.world.index(rid)], ())]
+            return [core.sense(rid, self.readings[rid], ())]
         out = self._watchdog() + core.sim.advance(self.dt_physics, 1)
         core.world.t = (core.tick * self.steps + self.step + 1) * self.dt_physics
         self.step, self.readings = self.step + 1, None
@@ -584,6 +585,14 @@ class RealTimeWorld:
             core.tick += 1
             out += self._start_tick()
         return out
+
+    def _readings(self) -> dict[int, Reading]:
+        """The senses of the robots due in this physics step (a prefix of `due`), from its
+        poses: only those, not the fleet's, at each of the period's phases."""
+        world, base = self.core.world, self._base()
+        end = base + (self.step + 1) * self.dt_physics
+        due = [rid for rid in self.due if base + self.phases[rid] < end]
+        return dict(zip(due, world.sense([world.index(rid) for rid in due]), strict=True))
 
     def _start_tick(self) -> list[Put]:
         """A tick's start: its truth, then its senses are due; or, a whole period late (an

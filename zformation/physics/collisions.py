@@ -20,16 +20,19 @@ class CollisionMonitor:
         self.obstacles = obstacles
         self.count = 0
         self._active: set[tuple] = set()
+        n = len(self.ids)
+        self._pairs = np.triu_indices(n, 1) if n <= DENSE_NEIGHBOUR_LIMIT else None
 
     def check(self, path: np.ndarray, t_end: float) -> list[Event]:
         """Events for collisions that begin along `path` (S, N, 3), stamped at t_end."""
         now: set[tuple] = set()
         steps, n = path.shape[:2]
-        if n <= DENSE_NEIGHBOUR_LIMIT:
-            delta = path[:, None, :, :2] - path[:, :, None, :2]
-            close = (np.einsum("sijk,sijk->sij", delta, delta) < (2.0 * self.radius) ** 2)
-            for i, j in np.argwhere(np.triu(close.any(axis=0), 1)):
-                now.add(("robot", self.ids[i], self.ids[j]))
+        if self._pairs is not None:  # each pair i < j once
+            first, second = self._pairs
+            delta = path[:, second, :2] - path[:, first, :2]
+            close = np.einsum("spk,spk->sp", delta, delta) < (2.0 * self.radius) ** 2
+            for p in np.flatnonzero(close.any(axis=0)):
+                now.add(("robot", self.ids[first[p]], self.ids[second[p]]))
         else:
             for poses in path:
                 for i, j in close_pairs(poses[:, :2], 2.0 * self.radius):
@@ -41,6 +44,8 @@ class CollisionMonitor:
             hit = (clearance.reshape(len(frames), n, -1) < self.radius).any(axis=0)
             for i, k in np.argwhere(hit):
                 now.add(("obstacle", self.ids[i], int(k)))
+        if not now and not self._active:  # the usual case: nothing touches
+            return []
         events = []
         for kind, a, b in sorted(now - self._active):
             detail = {"with_robot": b} if kind == "robot" else {"obstacle": b}

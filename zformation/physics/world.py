@@ -42,18 +42,22 @@ class World:
     def index(self, robot_id: int) -> int:
         return self._rows[robot_id]
 
-    def visible(self) -> np.ndarray:
-        """(N, K): obstacle k is within sensor range of robot i's centre."""
+    def visible(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """(N, K): obstacle k is within sensor range of robot i's centre (of `rows` only,
+        (R, K), if given)."""
+        xy = self.poses[:, :2] if rows is None else self.poses[rows, :2]
         if len(self.obstacles) == 0:
-            return np.zeros((len(self.ids), 0), dtype=bool)
+            return np.zeros((len(xy), 0), dtype=bool)
         sensor_range = self.config.world.sensor_range
-        return self.obstacles.clearance(self.poses[:, :2], sensor_range) < sensor_range
+        return self.obstacles.clearance(xy, sensor_range) < sensor_range
 
-    def sense(self) -> list[Reading]:
-        """Every robot's sense at the current time (seeded noise when configured)."""
-        visible = self.visible()
+    def sense(self, rows: list[int] | None = None) -> list[Reading]:
+        """Every robot's sense at the current time (seeded noise when configured), or
+        only those of `rows` (the real-time world senses a few robots at a time)."""
+        index = None if rows is None else np.asarray(rows, dtype=int)
+        visible = self.visible(index)
         w = self.config.world
-        poses = self.poses.copy()
+        poses = self.poses.copy() if index is None else self.poses[index]
         if self._noisy_pose:
             poses[:, :2] += self._rng.normal(0.0, w.pose_noise, size=(len(poses), 2))
             poses[:, 2] += self._rng.normal(0.0, w.heading_noise, size=len(poses))
