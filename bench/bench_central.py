@@ -79,6 +79,7 @@ class Sampler:
         self.latest: dict[int, tuple[float, float]] = {}
         self.rss: dict[int, float] = {}
         self.marks: dict[str, dict[int, tuple[float, float]]] = {}
+        self.times: dict[str, float] = {}
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.run, daemon=True)
 
@@ -98,6 +99,7 @@ class Sampler:
     def mark(self, name: str) -> None:
         self.read()
         self.marks[name] = dict(self.latest)
+        self.times[name] = time.monotonic()
 
 
 def run_one(n: int, seconds: float, pythonpath: str | None) -> dict:
@@ -139,7 +141,7 @@ def run_one(n: int, seconds: float, pythonpath: str | None) -> dict:
         if pid in start and pid in end:
             cpu.setdefault(role, []).append((end[pid][0] - start[pid][0],
                                              end[pid][1] - start[pid][1]))
-    wall = ticks / 20.0  # control.rate of the scenario
+    wall = sampler.times["end"] - sampler.times["start"]
 
     def mean(role: str, which: int) -> float:
         return sum(c[which] for c in cpu[role]) / len(cpu[role])
@@ -148,7 +150,7 @@ def run_one(n: int, seconds: float, pythonpath: str | None) -> dict:
     lag = (truth[-1][0] - truth[0][0]) / 1e9 - ticks * dt
     recorder_pid = next(p for p, r in sampler.roles.items() if r == "recorder")
     row = {
-        "robots": n, "ticks": ticks, "recorded": written,
+        "robots": n, "ticks": ticks, "recorded": written, "wall_s": wall,
         "recorder_us_per_message": 1e6 * mean("recorder", 1) / max(1, written),
         "recorder_main_us_per_message": 1e6 * mean("recorder", 0) / max(1, written),
         "recorder_core_percent": 100 * mean("recorder", 1) / wall,
@@ -158,6 +160,7 @@ def run_one(n: int, seconds: float, pythonpath: str | None) -> dict:
         "robot_ms_per_tick": 1e3 * mean("robot", 1) / max(1, ticks),
         "router_ms_per_tick": (1e3 * mean("router", 1) / max(1, ticks)) if "router" in cpu
         else None,
+        "recorder_cpu_s": mean("recorder", 1), "world_cpu_s": mean("world", 1),
         "recorder_lag_at_end_s": lag,
         "recorder_peak_rss_mib": sampler.rss.get(recorder_pid),
         "recorder_metadata": meta,
@@ -184,7 +187,7 @@ def plot(rows: list[dict], path: Path, machine: dict) -> None:
             if key == "robot":
                 values = [r["robot_ms_per_tick"] for r in mine]
             else:
-                values = [r[f"{key}_core_percent"] / 100 * 50.0 for r in mine]  # ms / 50 ms tick
+                values = [1e3 * r[f"{key}_cpu_s"] / r["ticks"] for r in mine]
             ax.plot(sizes, values, styles[code], color=colour, marker="o",
                     label=f"{label} ({'before' if code == 'baseline' else 'after'})")
     ax.set_xscale("log", base=2)
@@ -224,7 +227,9 @@ def main() -> None:
                       f"{row['recorder_lag_at_end_s']:.2f} s, {row['recorder_peak_rss_mib']:.0f}"
                       f" MiB), world {row['world_us_per_robot_tick']:.0f} µs/robot/tick "
                       f"({row['world_core_percent']:.0f} %), robot "
-                      f"{row['robot_ms_per_tick']:.2f} ms/tick", flush=True)
+                      f"{row['robot_ms_per_tick']:.2f} ms/tick; backlog peak "
+                      f"{row['recorder_metadata'].get('backlog_peak_messages', '-')} messages",
+                      flush=True)
     machine = machine_facts(load_average_at_start=load, load_average_at_end=os.getloadavg(),
                             baseline=args.baseline)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
