@@ -16,11 +16,18 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
+
+# Property tests assert properties, not speed: no per-example deadline and no "too slow"
+# health check, which a machine shared with other jobs trips (test_rmw.py did, twice).
+settings.register_profile("shared-machine", deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("shared-machine")
 
 # Ports below the kernel's ephemeral range (32768-60999 by default), so that an outgoing
 # connection of another test cannot take the port between our check and the bind.
