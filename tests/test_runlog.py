@@ -344,3 +344,32 @@ def test_plot_foreign_file_is_status_2(tmp_path):
     assert result.returncode == 2
     assert len(result.stderr.splitlines()) == 1 and "Traceback" not in result.stderr
     assert not (tmp_path / "fig.png").exists()
+
+
+def test_a_long_recording_keeps_little_per_chunk(tmp_path):
+    """The writer keeps every chunk's index until the summary: as its record's bytes, about
+    10 bytes a channel (a ChunkIndex with its dict of offsets kept some 100). 69 channels,
+    as 16 robots in real time have, and 400 chunks; mcap's reader then finds every message
+    through those indexes."""
+    import tracemalloc
+
+    from zformation.runlog import RunLogWriter
+
+    topics = [f"zf/t/robot/{k}/state" for k in range(69)]
+    path = tmp_path / "long.mcap"
+    retained = []
+    with RunLogWriter(path, "{}", chunk_size=4096) as writer:
+        tracemalloc.start()
+        for chunk in range(400):
+            for k, topic in enumerate(topics):
+                writer.write(topic, (chunk * 69 + k) * 1000, bytes(60))
+            if chunk in (99, 399):
+                retained.append(tracemalloc.get_traced_memory()[0])
+        tracemalloc.stop()
+    per_chunk = (retained[1] - retained[0]) / 300
+    assert per_chunk < 69 * 20, per_chunk  # 6,166 bytes with ChunkIndex objects
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and len(summary.chunk_indexes) >= 400
+        assert sum(1 for _ in reader.iter_messages()) == 400 * 69

@@ -71,7 +71,7 @@ class _McapWriter:
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._counts: dict[int, int] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes: list[bytes] = []  # records, not ChunkIndex objects (below)
         self._metadata_indexes: list[MetadataIndex] = []
         self._messages = 0
         self._start, self._end = 0, 0  # the file's first and last log time
@@ -164,11 +164,17 @@ class _McapWriter:
             at += 15 + 8 * len(flat)
         indexes = b"".join(parts)
         self._out(indexes)
-        self._chunk_indexes.append(ChunkIndex(
+        # Kept as its record's bytes until the summary: about 10 bytes a channel, where a
+        # ChunkIndex and its dict of offsets cost a long recording some 100 (about 0.6 MiB
+        # a minute at 16 robots in real time, bench/bench_soak.py).
+        builder = RecordBuilder()
+        ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end,
             chunk_start_offset=chunk, chunk_length=indexes_start - chunk,
             message_index_offsets=offsets, message_index_length=len(indexes),
-            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data),
+        ).write(builder)
+        self._chunk_indexes.append(builder.end())
         self._new_chunk()
 
     def finish(self) -> None:
@@ -190,7 +196,10 @@ class _McapWriter:
         for opcode, records in groups:
             start = builder.count
             for record in records:
-                record.write(builder)
+                if isinstance(record, bytes):
+                    builder.write(record)
+                else:
+                    record.write(builder)
             offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start,
                                          group_length=builder.count - start))
         offset_start = summary_start + builder.count
