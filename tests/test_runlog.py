@@ -367,7 +367,7 @@ def test_a_long_recording_keeps_little_per_chunk(tmp_path):
                 retained.append(tracemalloc.get_traced_memory()[0])
         tracemalloc.stop()
     per_chunk = (retained[1] - retained[0]) / 300
-    assert per_chunk < 69 * 20, per_chunk  # 6,166 bytes with ChunkIndex objects
+    assert per_chunk < 69 * 20, per_chunk  # 6,166 with ChunkIndex objects, 883 now
     with path.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
