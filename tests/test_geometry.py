@@ -261,3 +261,21 @@ def test_pruned_queries_agree_with_full_ones_within_range():
     np.testing.assert_allclose(pruned_q[near], full_q[near], atol=1e-12)
     far = np.linalg.norm(pruned_q - p[:, None, :], axis=-1)
     assert np.all(far[~near] >= within - 1e-12)
+
+
+def test_surely_beyond_never_says_so_of_a_near_obstacle():
+    """The robot's shortcut of eq. (18) (agent/robot.py): True only where every obstacle is
+    farther than the distance; its bounding circles make it False near the boundary too."""
+    obstacles = ObstacleSet([Circle((0.0, 0.0), 1.0), Segment((5.0, 0.0), (5.0, 4.0)),
+                             Polygon(((10.0, 0.0), (12.0, 0.0), (11.0, 2.0)))])
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-5.0, 17.0, size=(2000, 2))
+    said = 0
+    for p in points:
+        if obstacles.surely_beyond(p[None], 1.5):
+            said += 1
+            assert obstacles.clearance(p[None]).min() > 1.5
+    assert 0 < said < len(points)  # both answers come up
+    assert not obstacles.surely_beyond(np.array([[0.0, 2.4]]), 1.5)  # 1.4 m from the circle
+    assert obstacles.surely_beyond(np.array([[0.0, -2.6]]), 1.5)
+    assert not ObstacleSet([]).surely_beyond(np.zeros((1, 2)), 1.0)

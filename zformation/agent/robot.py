@@ -29,6 +29,9 @@ class NeighbourView(NamedTuple):
     age: float = 0.0
 
 
+BEYOND_MARGIN = 1e-6  # m: obstacles at least d′ + this away are surely outside N_i^β
+
+
 class PushCache:
     """r for (pose, obstacles): obstacle sets are built once per distinct obstacle list."""
 
@@ -57,6 +60,8 @@ class PushCache:
             if len(self._sets) > 4096:
                 self._sets.clear()
             obstacle_set = self._sets[obstacles] = ObstacleSet(obstacles)
+        if obstacle_set.surely_beyond(p, self._params.d_obstacle + BEYOND_MARGIN):
+            return np.zeros_like(p)  # N_i^β is empty: what obstacle_push would sum to
         closest = obstacle_set.closest_points(p)
         return obstacle_push(p, closest, np.ones(closest.shape[:2], dtype=bool), self._params)
 

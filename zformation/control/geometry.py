@@ -196,6 +196,11 @@ class ObstacleSet:
             res[:, k] = _point_in_polygon(p, v)
         return res
 
+    def surely_beyond(self, p: np.ndarray, distance: float) -> bool:
+        """Every point p_i (N, 2) is farther than `distance` from every obstacle, by the
+        obstacles' bounding circles (a cheap test; False says nothing)."""
+        return bool(len(self.obstacles)) and bool(np.all(self._bound_gap(p) > distance))
+
     def _bound_gap(self, p: np.ndarray) -> np.ndarray:
         """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
         centres, radii = self._bounds()
