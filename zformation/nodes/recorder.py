@@ -173,13 +173,14 @@ class RecorderNode:
                 self._take_ros2(log, key, payload, log_time)
             else:
                 Requests.answer(payload)  # what came before a node's query is in
-        if not backlog.items and backlog.episode is not None:
-            self._log_drops(log, backlog.close_episode())
+        if not backlog.items:
+            episode = backlog.close_episode()
+            if episode is not None:
+                self._log_drops(log, episode)
 
-    def _log_drops(self, log: RunLogWriter, episode: Episode | None) -> None:
+    def _log_drops(self, log: RunLogWriter, episode: Episode) -> None:
         """A "dropped" event on the log's zf/<fleet>/recorder/drops channel: how many
         messages and bytes, from when to when, by key."""
-        assert episode is not None
         detail = episode.to_dict()
         log.write(self.drops_key, time.time_ns(), Event(self.t, "dropped", None, detail).encode())
         self.drop_events += 1
