@@ -346,11 +346,11 @@ def test_plot_foreign_file_is_status_2(tmp_path):
     assert not (tmp_path / "fig.png").exists()
 
 
-def test_a_long_recording_keeps_little_per_chunk(tmp_path):
-    """The writer keeps every chunk's index until the summary: as its record's bytes, about
-    10 bytes a channel (a ChunkIndex with its dict of offsets kept some 100). 69 channels,
-    as 16 robots in real time have, and 400 chunks; mcap's reader then finds every message
-    through those indexes."""
+def test_a_long_recording_keeps_nothing_per_chunk(tmp_path):
+    """The writer keeps every chunk's index until the summary, in a temporary file, not in
+    memory (a ChunkIndex object with its dict of offsets kept some 6 KB a chunk of 69
+    channels, its record's bytes 883). 69 channels, as 16 robots in real time have, and 400
+    chunks; mcap's reader then finds every message through those indexes."""
     import tracemalloc
 
     from zformation.runlog import RunLogWriter
@@ -367,7 +367,7 @@ def test_a_long_recording_keeps_little_per_chunk(tmp_path):
                 retained.append(tracemalloc.get_traced_memory()[0])
         tracemalloc.stop()
     per_chunk = (retained[1] - retained[0]) / 300
-    assert per_chunk < 69 * 20, per_chunk  # 6,166 with ChunkIndex objects, 883 now
+    assert per_chunk < 50, per_chunk
     with path.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()

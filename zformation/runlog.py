@@ -18,6 +18,7 @@ import json
 import math
 import mmap
 import struct
+import tempfile
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -71,7 +72,10 @@ class _McapWriter:
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
         self._counts: dict[int, int] = {}
-        self._chunk_indexes: list[bytes] = []  # records, not ChunkIndex objects (below)
+        # the chunk indexes wait for the summary in a temporary file, not in memory: a
+        # recording's index grows with its length (some 120 chunks a minute at 16 robots)
+        self._chunk_indexes: BinaryIO = tempfile.TemporaryFile()  # noqa: SIM115 - finish()
+        self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._messages = 0
         self._start, self._end = 0, 0  # the file's first and last log time
@@ -146,7 +150,7 @@ class _McapWriter:
             return
         data = b"".join(self._parts)
         compressed = self._zstd.compress(data)
-        self._start = (min(self._start, self._chunk_start) if self._chunk_indexes
+        self._start = (min(self._start, self._chunk_start) if self._chunk_count
                        else self._chunk_start)
         self._end = max(self._end, self._chunk_end)
         chunk = self._records(Chunk(compression="zstd", data=compressed,
@@ -164,9 +168,6 @@ class _McapWriter:
             at += 15 + 8 * len(flat)
         indexes = b"".join(parts)
         self._out(indexes)
-        # Kept as its record's bytes until the summary: about 10 bytes a channel, where a
-        # ChunkIndex and its dict of offsets cost a long recording some 100 (about 0.6 MiB
-        # a minute at 16 robots in real time, bench/bench_soak.py).
         builder = RecordBuilder()
         ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end,
@@ -174,7 +175,8 @@ class _McapWriter:
             message_index_offsets=offsets, message_index_length=len(indexes),
             compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data),
         ).write(builder)
-        self._chunk_indexes.append(builder.end())
+        self._chunk_indexes.write(builder.end())
+        self._chunk_count += 1
         self._new_chunk()
 
     def finish(self) -> None:
@@ -186,12 +188,15 @@ class _McapWriter:
         statistics = Statistics(
             attachment_count=0, channel_count=len(self._channels),
             channel_message_counts={c: n for c, n in self._counts.items() if n},
-            chunk_count=len(self._chunk_indexes), message_count=self._messages,
+            chunk_count=self._chunk_count, message_count=self._messages,
             message_end_time=self._end, message_start_time=self._start,
             metadata_count=len(self._metadata_indexes), schema_count=len(self._schemas))
+        self._chunk_indexes.seek(0)
+        chunk_indexes = self._chunk_indexes.read()  # records, as flush() wrote them
+        self._chunk_indexes.close()
         groups: list[tuple[int, list[Any]]] = [
             (Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channels),
-            (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+            (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, [chunk_indexes]),
             (Opcode.ATTACHMENT_INDEX, []), (Opcode.METADATA_INDEX, self._metadata_indexes)]
         for opcode, records in groups:
             start = builder.count
