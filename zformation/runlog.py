@@ -134,6 +134,32 @@ class _McapWriter:
         if self._size > self._chunk_size:
             self.flush()
 
+    def add_messages(self, channels: list[int], sequences: list[int], log_time: int,
+                     datas: list[bytes]) -> None:
+        """``add_message`` for each of several messages of one log time (the same bytes)."""
+        pack, parts, index, counts = _MESSAGE.pack, self._parts, self._index, self._counts
+        size, limit, pending = self._size, self._chunk_size, False
+        for channel, sequence, data in zip(channels, sequences, datas, strict=True):
+            entries = index.get(channel)
+            if entries is None:
+                entries = index[channel] = []
+            entries += (log_time, size)
+            parts += (pack(5, 22 + len(data), channel, sequence, log_time, log_time), data)
+            size += 31 + len(data)
+            counts[channel] += 1
+            pending = True
+            if size > limit:
+                self._size = size
+                self._chunk_start = min(self._chunk_start, log_time)
+                self._chunk_end = max(self._chunk_end, log_time)
+                self.flush()
+                parts, index, size, pending = self._parts, self._index, 0, False
+        self._size = size
+        if pending:
+            self._chunk_start = min(self._chunk_start, log_time)
+            self._chunk_end = max(self._chunk_end, log_time)
+        self._messages += len(datas)
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         builder = RecordBuilder()
         Metadata(name=name, metadata=data).write(builder)
@@ -273,6 +299,23 @@ class RunLogWriter:
                                  log_time_ns if publish_time_ns is None else publish_time_ns,
                                  self._sequence[topic])
         self.written += 1
+
+    def write_many(self, topics: list[str], log_time_ns: int, payloads: list[bytes]) -> None:
+        """``write`` of each (topic, payload) in turn, at one log time: the same file."""
+        known, sequence = self._channels, self._sequence
+        channels, sequences, datas = [], [], []
+        for topic, data in zip(topics, payloads, strict=True):
+            channel = known.get(topic)
+            if channel is None:  # its channel record goes before its message
+                self._writer.add_messages(channels, sequences, log_time_ns, datas)
+                channels, sequences, datas = [], [], []
+                channel = self.channel(topic)
+            sequence[topic] = number = sequence[topic] + 1
+            channels.append(channel)
+            sequences.append(number)
+            datas.append(data)
+        self._writer.add_messages(channels, sequences, log_time_ns, datas)
+        self.written += len(payloads)
 
     def typed_channel(self, topic: str, message_encoding: str,
                       schema: ChannelSchema | None) -> int:

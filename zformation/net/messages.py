@@ -10,10 +10,13 @@ from __future__ import annotations
 import itertools
 import math
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, cast
 
 import msgpack
+import numpy as np
 
 from zformation.control.geometry import Circle, Obstacle, Segment, obstacle_from_dict
 
@@ -281,6 +284,45 @@ class State:
         return cls(read_integer(o, "id"), read_integer(o, "tick"), read_number(o, "t"),
                    read_integer(o, "seq"), _vec3(o.get("pose"), "pose"), read_obstacles(o),
                    _vec2(o.get("velocity"), "velocity"), read_number(o, "stamp"))
+
+
+@lru_cache(maxsize=1 << 16)
+def _state_head(robot_id: int) -> bytes:
+    """A state's map header and its "v" and "id" fields, as ``State.encode`` packs them."""
+    return b"\x8a" + pack_items("v", VERSION, "id", robot_id)
+
+
+def pack_items(*items: object) -> bytes:
+    """msgpack of each item in turn: the bytes of a map's fields, the header apart."""
+    return b"".join(msgpack.packb(item, use_bin_type=True) for item in items)
+
+
+def encode_states(ids: Sequence[int], tick: int, t: float, seq: int, poses: np.ndarray,
+                  obstacles: Sequence[tuple[Obstacle, ...]], velocity: np.ndarray,
+                  stamp: float) -> list[bytes]:
+    """``State(ids[m], tick, t, seq, poses[m], obstacles[m], velocity[m], stamp).encode()``
+    for every m, the same bytes, built from the arrays poses (M, 3) and velocity (M, 2):
+    a batch run's states of a tick. Robots sharing an obstacle tuple share its packing."""
+    m = len(ids)
+    floats = np.empty((m, 5, 9), dtype=np.uint8)  # msgpack float 64: 0xcb, big-endian
+    floats[:, :, 0] = 0xCB
+    values = np.concatenate((poses, velocity), axis=1).astype(">f8")
+    floats[:, :, 1:] = values.view(np.uint8).reshape(m, 5, 8)
+    blob = floats.tobytes()
+    mid = pack_items("tick", tick, "t", t, "seq", seq, "pose") + b"\x93"
+    tail = pack_items("stamp", stamp)
+    packed: dict[int, bytes] = {}  # id of an obstacle tuple -> its field, "velocity" after
+    out = []
+    for row, (robot_id, seen) in enumerate(zip(ids, obstacles, strict=True)):
+        middle = packed.get(id(seen))
+        if middle is None:
+            middle = packed[id(seen)] = pack_items(
+                "obstacles", [o.to_dict() for o in seen], "velocity") + b"\x92"
+        at = 45 * row
+        body = b"".join((_state_head(robot_id), mid, blob[at:at + 27], middle,
+                         blob[at + 27:at + 45], tail))
+        out.append(body + CRC_TAIL + zlib.crc32(body).to_bytes(4, "big"))
+    return out
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
 from zformation.net.cells import Cell, pose_cell
-from zformation.net.messages import Event, State, Truth, encode_obstacles
+from zformation.net.messages import Event, Truth, encode_obstacles, encode_states
 from zformation.net.plan_message import PlanMessage
 from zformation.physics.world import World
 from zformation.runlog import RunLogWriter
@@ -127,25 +127,28 @@ class _StateLog:
     def __init__(self, config: Config, log: RunLogWriter):
         self.log, self.config = log, config
         self.side = config.runtime.cell_side(config.control.interaction_range)
+        self.ids = config.ids
         self.keys: dict[tuple[int, Cell], str] = {}
         self.seen: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
 
     def write(self, k: int, t: float, t_ns: int, poses: np.ndarray, visible: np.ndarray,
               velocity: np.ndarray) -> None:
         offset, side, fleet = self.config.control.offset, self.side, self.config.scenario.name
-        obstacles = self.config.obstacles
-        for rid, pose, row, v in zip(self.config.ids, poses.tolist(), visible,
-                                     velocity.tolist(), strict=True):
+        obstacles, ids, known = self.config.obstacles, self.ids, self.keys
+        topics, seen = [], []
+        for rid, pose, row in zip(ids, poses.tolist(), visible, strict=True):
             cell = pose_cell(pose, offset, side)
-            key = self.keys.get((rid, cell))
+            key = known.get((rid, cell))
             if key is None:
-                key = self.keys[rid, cell] = keys.state_key(fleet, rid, cell)
+                key = known[rid, cell] = keys.state_key(fleet, rid, cell)
+            topics.append(key)
             mask = row.tobytes()
-            seen = self.seen.get(mask)
-            if seen is None:
-                seen = self.seen[mask] = tuple(obstacles[j] for j in np.flatnonzero(row))
-            self.log.write(key, t_ns, State(rid, k, t, k + 1, tuple(pose), seen, tuple(v),
-                                            t).encode())
+            robot_seen = self.seen.get(mask)
+            if robot_seen is None:
+                robot_seen = self.seen[mask] = tuple(obstacles[j] for j in np.flatnonzero(row))
+            seen.append(robot_seen)
+        self.log.write_many(topics, t_ns, encode_states(ids, k, t, k + 1, poses, seen,
+                                                        velocity, t))
 
 
 def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
