@@ -78,11 +78,22 @@ def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarr
     """
     if not paired:
         p, center, radius = p[:, None, :], center[None, :, :], radius[None, :]
-    delta = p - center
-    norm = np.sqrt(np.add.reduce(delta * delta, axis=-1))  # np.linalg.norm's sum, leaner
-    unit = np.where(norm[..., None] > 0.0, delta / np.where(norm > 0.0, norm, 1.0)[..., None],
-                    np.array([1.0, 0.0]))
-    return center + radius[..., None] * unit
+    dx, dy = p[..., 0] - center[..., 0], p[..., 1] - center[..., 1]
+    norm = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm's value, without its reduction
+    away = norm > 0.0
+    safe = np.where(away, norm, 1.0)
+    out = np.empty(dx.shape + (2,))
+    out[..., 0] = center[..., 0] + radius * np.where(away, dx / safe, 1.0)
+    out[..., 1] = center[..., 1] + radius * np.where(away, dy / safe, 0.0)
+    return out
+
+
+def _distances(p: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """‖p_i − c_k‖ for points (N, 2) and centres (K, 2) -> (N, K): np.linalg.norm's value,
+    bit for bit, without its reduction over an axis of two."""
+    dx = p[:, 0, None] - centres[None, :, 0]
+    dy = p[:, 1, None] - centres[None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def _point_in_polygon(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -190,7 +201,7 @@ class ObstacleSet:
         """(N, K) bool: point p_i lies strictly inside obstacle k (circles and polygons)."""
         res = np.zeros((len(p), len(self.obstacles)), dtype=bool)
         if len(self._circle_index):
-            dist = np.linalg.norm(p[:, None, :] - self._circle_center[None], axis=-1)
+            dist = _distances(p, self._circle_center)
             res[:, self._circle_index] = dist < self._circle_radius[None, :]
         for k, v in self._polygons:
             res[:, k] = _point_in_polygon(p, v)
@@ -203,8 +214,15 @@ class ObstacleSet:
 
     def _bound_gap(self, p: np.ndarray) -> np.ndarray:
         """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
+        key = p.tobytes()  # the world asks twice a tick of the same truth (sense, collisions)
+        cached = getattr(self, "_gap_cache", None)
+        if cached is not None and cached[0] == key and cached[1] == p.shape:
+            return cached[2]
         centres, radii = self._bounds()
-        return np.linalg.norm(p[:, None, :] - centres[None], axis=-1) - radii[None, :]
+        gap = _distances(p, centres) - radii[None, :]
+        gap.flags.writeable = False  # shared by the callers of the same points
+        self._gap_cache = (key, p.shape, gap)
+        return gap
 
     def clearance(self, p: np.ndarray, within: float | None = None) -> np.ndarray:
         """(N, K) signed distance from p_i to obstacle k's boundary: negative inside.
@@ -213,10 +231,14 @@ class ObstacleSet:
         """
         if within is not None and len(p) * len(self.obstacles) > PRUNE_ABOVE:
             out = self._bound_gap(p)  # a circle's signed clearance is |p − c| − R
+            if self._other_index:
+                out = out.copy()
             for col in self._other_index:
                 rows = np.flatnonzero(out[:, col] < within)
                 if len(rows):
                     out[rows, col] = self._single(col).clearance(p[rows])[:, 0]
             return out
-        dist = np.linalg.norm(self.closest_points(p, within) - p[:, None, :], axis=-1)
+        closest = self.closest_points(p, within)
+        dx, dy = closest[..., 0] - p[:, 0, None], closest[..., 1] - p[:, 1, None]
+        dist = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm's value, without its reduction
         return np.where(self.inside(p), -dist, dist)

@@ -20,23 +20,28 @@ class CollisionMonitor:
         self.obstacles = obstacles
         self.count = 0
         self._active: set[tuple] = set()
-        n = len(self.ids)
-        self._pairs = np.triu_indices(n, 1) if n <= DENSE_NEIGHBOUR_LIMIT else None
+
+    def _close_robots(self, path: np.ndarray) -> np.ndarray:
+        """Pairs (P, 2), i < j, closer than two radii at some step of `path` (S, N, 3):
+        those of the last step within two radii and twice the farthest any robot was from
+        its last position (no closer pair can exist), checked at every step."""
+        last = path[-1, :, :2]
+        sx, sy = path[:, :, 0] - last[:, 0], path[:, :, 1] - last[:, 1]
+        reach = float(np.sqrt(np.max(sx * sx + sy * sy)))
+        contact = 2.0 * self.radius
+        pairs = close_pairs(last, contact + 2.0 * reach + 1e-9)
+        if not len(pairs):
+            return pairs
+        first, second = path[:, pairs[:, 0], :2], path[:, pairs[:, 1], :2]
+        dx, dy = second[..., 0] - first[..., 0], second[..., 1] - first[..., 1]
+        return pairs[(dx * dx + dy * dy < contact**2).any(axis=0)]
 
     def check(self, path: np.ndarray, t_end: float) -> list[Event]:
         """Events for collisions that begin along `path` (S, N, 3), stamped at t_end."""
         now: set[tuple] = set()
         steps, n = path.shape[:2]
-        if self._pairs is not None:  # each pair i < j once
-            first, second = self._pairs
-            delta = path[:, second, :2] - path[:, first, :2]
-            close = np.einsum("spk,spk->sp", delta, delta) < (2.0 * self.radius) ** 2
-            for p in np.flatnonzero(close.any(axis=0)):
-                now.add(("robot", self.ids[first[p]], self.ids[second[p]]))
-        else:
-            for poses in path:
-                for i, j in close_pairs(poses[:, :2], 2.0 * self.radius):
-                    now.add(("robot", self.ids[i], self.ids[j]))
+        for i, j in self._close_robots(path):
+            now.add(("robot", self.ids[i], self.ids[j]))
         if len(self.obstacles):
             # large fleets: obstacle contact on the tick's last pose (robots move ~2 cm a tick)
             frames = path if n <= DENSE_NEIGHBOUR_LIMIT else path[-1:]
