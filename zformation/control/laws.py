@@ -20,8 +20,7 @@ import numpy as np
 from zformation.control.sigma import (
     phi_alpha,
     phi_beta,
-    sigma_gradient,
-    sigma_norm,
+    sigma_norm_and_gradient,
     sigma_norm_of_distance,
 )
 
@@ -79,10 +78,10 @@ def alpha_sum(p: np.ndarray, i_idx: np.ndarray, j_idx: np.ndarray, params: LawPa
     d_alpha: ‖d_ij‖_σ per edge (formation templates), or None for the paper's single d.
     """
     z = p[j_idx] - p[i_idx]
-    s = sigma_norm(z, params.epsilon)
+    s, n_ij = sigma_norm_and_gradient(z, params.epsilon)
     phi = phi_alpha(s, params.a, params.b, params.h, params.r_alpha,
                     params.d_alpha if d_alpha is None else d_alpha)
-    return _sum_per_robot(i_idx, phi[:, None] * sigma_gradient(z, params.epsilon), len(p))
+    return _sum_per_robot(i_idx, phi[:, None] * n_ij, len(p))
 
 
 def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
@@ -94,10 +93,13 @@ def obstacle_push(p: np.ndarray, closest: np.ndarray, valid: np.ndarray,
     if closest.shape[1] == 0:
         return np.zeros_like(p)
     z = closest - p[:, None, :]
-    rows, cols = np.nonzero(valid & (np.add.reduce(z * z, axis=-1) < params.d_obstacle**2))
+    zx, zy = z[..., 0], z[..., 1]
+    rows, cols = np.nonzero(valid & (zx * zx + zy * zy < params.d_obstacle**2))
+    if not len(rows):  # N_i^β empty for all: the sums below would be exactly zero
+        return np.zeros_like(p)
     z = z[rows, cols]  # the pairs of N_i^β only: a large fleet has few near an obstacle
-    phi = phi_beta(sigma_norm(z, params.epsilon), params.h, params.d_beta)
-    return _sum_per_robot(rows, phi[:, None] * sigma_gradient(z, params.epsilon), len(p))
+    s, n_ik = sigma_norm_and_gradient(z, params.epsilon)
+    return _sum_per_robot(rows, phi_beta(s, params.h, params.d_beta)[:, None] * n_ik, len(p))
 
 
 def navigation(p: np.ndarray, goal: np.ndarray, params: LawParams) -> np.ndarray:

@@ -27,6 +27,14 @@ def sigma_gradient(z: np.ndarray, epsilon: float) -> np.ndarray:
     return z / np.sqrt(1.0 + epsilon * np.add.reduce(z * z, axis=-1, keepdims=True))
 
 
+def sigma_norm_and_gradient(z: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+    """‖z‖_σ (eq. 4) and σ_ε(z) (eq. 5) of vectors z (M, 2) sharing sqrt(1 + ε‖z‖²): the
+    values of ``sigma_norm`` and ``sigma_gradient``, bit for bit, in fewer numpy calls."""
+    zx, zy = z[:, 0], z[:, 1]
+    root = np.sqrt(1.0 + epsilon * (zx * zx + zy * zy))
+    return (root - 1.0) / epsilon, z / root[:, None]
+
+
 def rho_h(s: np.ndarray | float, h: float) -> np.ndarray:
     """Bump function ρ_h (eq. 7): 1 on [0, h), a cosine fall to 0 on [h, 1], 0 beyond."""
     s = np.asarray(s, dtype=float)

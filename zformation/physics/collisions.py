@@ -3,6 +3,8 @@ radii, robots whose clearance to an obstacle is below one radius."""
 
 from __future__ import annotations
 
+from itertools import repeat
+
 import numpy as np
 
 from zformation.config import Config
@@ -16,6 +18,7 @@ class CollisionMonitor:
 
     def __init__(self, config: Config, obstacles: ObstacleSet):
         self.ids = config.ids
+        self._id_array = np.array(self.ids, dtype=np.int64)
         self.radius = config.world.robot_radius
         self.obstacles = obstacles
         self.count = 0
@@ -38,17 +41,18 @@ class CollisionMonitor:
 
     def check(self, path: np.ndarray, t_end: float) -> list[Event]:
         """Events for collisions that begin along `path` (S, N, 3), stamped at t_end."""
-        now: set[tuple] = set()
-        steps, n = path.shape[:2]
-        for i, j in self._close_robots(path):
-            now.add(("robot", self.ids[i], self.ids[j]))
+        n = path.shape[1]
+        pairs = self._close_robots(path)
+        ids = self._id_array
+        now: set[tuple] = set(zip(repeat("robot"), ids[pairs[:, 0]].tolist(),
+                                  ids[pairs[:, 1]].tolist()))
         if len(self.obstacles):
             # large fleets: obstacle contact on the tick's last pose (robots move ~2 cm a tick)
             frames = path if n <= DENSE_NEIGHBOUR_LIMIT else path[-1:]
             clearance = self.obstacles.clearance(frames[..., :2].reshape(-1, 2), self.radius)
-            hit = (clearance.reshape(len(frames), n, -1) < self.radius).any(axis=0)
-            for i, k in np.argwhere(hit):
-                now.add(("obstacle", self.ids[i], int(k)))
+            rows, cols = np.nonzero((clearance.reshape(len(frames), n, -1)
+                                     < self.radius).any(axis=0))
+            now.update(zip(repeat("obstacle"), ids[rows].tolist(), cols.tolist()))
         if not now and not self._active:  # the usual case: nothing touches
             return []
         events = []
