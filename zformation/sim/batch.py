@@ -130,25 +130,43 @@ class _StateLog:
         self.ids = config.ids
         self.keys: dict[tuple[int, Cell], str] = {}
         self.seen: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
+        self.cells = np.full((len(self.ids), 2), np.iinfo(np.int64).min)  # none yet
+        self.topics = [""] * len(self.ids)  # each robot's key of its cell in self.cells
+
+    def _cells(self, poses: np.ndarray) -> np.ndarray:
+        """Every robot's ``pose_cell`` (N, 2), numpy's cosines and sines checked against
+        math's (pose_cell's) where an offset point is within 1e-9 of a cell's border."""
+        offset, side = self.config.control.offset, self.side
+        q = np.empty((len(poses), 2))
+        q[:, 0] = (poses[:, 0] + offset * np.cos(poses[:, 2])) / side
+        q[:, 1] = (poses[:, 1] + offset * np.sin(poses[:, 2])) / side
+        cells = np.floor(q).astype(np.int64)
+        for i in np.flatnonzero((np.abs(q - np.round(q)) < 1e-9).any(axis=1)):
+            cells[i] = pose_cell(poses[i].tolist(), offset, side)
+        return cells
 
     def write(self, k: int, t: float, t_ns: int, poses: np.ndarray, visible: np.ndarray,
               velocity: np.ndarray) -> None:
-        offset, side, fleet = self.config.control.offset, self.side, self.config.scenario.name
-        obstacles, ids, known = self.config.obstacles, self.ids, self.keys
-        topics, seen = [], []
-        for rid, pose, row in zip(ids, poses.tolist(), visible, strict=True):
-            cell = pose_cell(pose, offset, side)
-            key = known.get((rid, cell))
+        fleet, obstacles, ids, known = self.config.scenario.name, self.config.obstacles, \
+            self.ids, self.keys
+        cells = self._cells(poses)
+        for i in np.flatnonzero((cells != self.cells).any(axis=1)).tolist():
+            cell = (int(cells[i, 0]), int(cells[i, 1]))
+            key = known.get((ids[i], cell))
             if key is None:
-                key = known[rid, cell] = keys.state_key(fleet, rid, cell)
-            topics.append(key)
-            mask = row.tobytes()
+                key = known[ids[i], cell] = keys.state_key(fleet, ids[i], cell)
+            self.topics[i] = key
+        self.cells = cells
+        seen: list[tuple[Obstacle, ...]] = [()] * len(ids)
+        for i in np.flatnonzero(visible.any(axis=1)).tolist():
+            mask = visible[i].tobytes()
             robot_seen = self.seen.get(mask)
             if robot_seen is None:
-                robot_seen = self.seen[mask] = tuple(obstacles[j] for j in np.flatnonzero(row))
-            seen.append(robot_seen)
-        self.log.write_many(topics, t_ns, encode_states(ids, k, t, k + 1, poses, seen,
-                                                        velocity, t))
+                robot_seen = self.seen[mask] = tuple(obstacles[j]
+                                                     for j in np.flatnonzero(visible[i]))
+            seen[i] = robot_seen
+        self.log.write_many(self.topics, t_ns, encode_states(ids, k, t, k + 1, poses, seen,
+                                                             velocity, t))
 
 
 def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
