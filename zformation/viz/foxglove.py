@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import orjson
 
 Color = tuple[float, float, float, float]
 
@@ -43,18 +44,25 @@ def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, theta: float = 0.0) -> 
 IDENTITY = pose()  # shared by every line: its points are in the entity's frame
 
 
-def frame_transforms(ns: int, children: list[str], poses: np.ndarray) -> list[dict]:
-    """foxglove.FrameTransform world → child of each unicycle pose (x, y, θ) row of `poses`
-    (z = 0), vectorised (one per robot per
-    tick is the largest part of a big fleet's viewer channels)."""
-    at = stamp(ns)
+def frame_transforms_json(ns: int, children: list[str], poses: np.ndarray) -> bytes:
+    """The compact JSON of {"transforms": [foxglove.FrameTransform world → child of each
+    unicycle pose (x, y, θ) row of `poses` (z = 0), rotations to 1e-9]}, as orjson writes
+    those dicts, byte for byte: the floats formatted by orjson in one call, the rest from a
+    template (one transform per robot per tick is the largest part of a big fleet's viewer
+    channels)."""
+    at = orjson.dumps(stamp(ns))
     half = 0.5 * poses[:, 2]
-    rows = zip(children, poses[:, 0].tolist(), poses[:, 1].tolist(),
-               np.round(np.sin(half), 9).tolist(), np.round(np.cos(half), 9).tolist(),
-               strict=True)
-    return [{"timestamp": at, "parent_frame_id": WORLD, "child_frame_id": child,
-             "translation": {"x": x, "y": y, "z": 0.0},
-             "rotation": {"x": 0, "y": 0, "z": qz, "w": qw}} for child, x, y, qz, qw in rows]
+    values = np.empty((len(poses), 4))
+    values[:, 0], values[:, 1] = poses[:, 0], poses[:, 1]
+    values[:, 2], values[:, 3] = np.round(np.sin(half), 9), np.round(np.cos(half), 9)
+    numbers = orjson.dumps(values.ravel().tolist())[1:-1].split(b",")
+    head = b'{"timestamp":' + at + b',"parent_frame_id":' + orjson.dumps(WORLD) + \
+        b',"child_frame_id":'
+    items = [b"".join((head, orjson.dumps(child), b',"translation":{"x":', x, b',"y":', y,
+                       b',"z":0.0},"rotation":{"x":0,"y":0,"z":', qz, b',"w":', qw, b"}}"))
+             for child, x, y, qz, qw in zip(children, numbers[0::4], numbers[1::4],
+                                            numbers[2::4], numbers[3::4], strict=True)]
+    return b'{"transforms":[' + b",".join(items) + b"]}"
 
 
 def entity(ns: int, entity_id: str, frame_id: str = WORLD, frame_locked: bool = False,

@@ -171,10 +171,10 @@ class Viewer:
         if truth.tick % self.tf_stride == 0:
             centre = (poses[:, :2] if cols is self.all_columns else xy[np.sort(cols)]).mean(
                 axis=0)  # over the columns in order, as before
-            transforms = fg.frame_transforms(log_time, [*(self.frames[i] for i in ids),
-                                                        FLEET_FRAME],
-                                             np.vstack([poses, (centre[0], centre[1], 0.0)]))
-            out.append(Out("/viz/tf", TRANSFORMS, log_time, _json({"transforms": transforms})))
+            transforms = fg.frame_transforms_json(
+                log_time, [*(self.frames[i] for i in ids), FLEET_FRAME],
+                np.vstack([poses, (centre[0], centre[1], 0.0)]))
+            out.append(Out("/viz/tf", TRANSFORMS, log_time, transforms))
             out += self._plots(truth, xy, centre, goal, log_time)
         if truth.tick % self.scene_stride == 0:
             for i, pt in zip(ids, fg.points(poses[:, :2], 0.01), strict=True):
