@@ -294,7 +294,7 @@ def _state_head(robot_id: int) -> bytes:
 
 def pack_items(*items: object) -> bytes:
     """msgpack of each item in turn: the bytes of a map's fields, the header apart."""
-    return b"".join(msgpack.packb(item, use_bin_type=True) for item in items)
+    return b"".join(map(msgpack.Packer(use_bin_type=True).pack, items))
 
 
 def encode_states(ids: Sequence[int], tick: int, t: float, seq: int, poses: np.ndarray,

@@ -23,11 +23,19 @@ class CollisionMonitor:
         self.obstacles = obstacles
         self.count = 0
         self._active: set[tuple] = set()
+        n = len(self.ids)
+        self._pairs = np.triu_indices(n, 1) if n <= DENSE_NEIGHBOUR_LIMIT else None
 
     def _close_robots(self, path: np.ndarray) -> np.ndarray:
         """Pairs (P, 2), i < j, closer than two radii at some step of `path` (S, N, 3):
         those of the last step within two radii and twice the farthest any robot was from
-        its last position (no closer pair can exist), checked at every step."""
+        its last position (no closer pair can exist), checked at every step; a small
+        fleet's pairs all checked at once."""
+        if self._pairs is not None:
+            first, second = self._pairs
+            delta = path[:, second, :2] - path[:, first, :2]
+            close = np.einsum("spk,spk->sp", delta, delta) < (2.0 * self.radius) ** 2
+            return np.stack(self._pairs, axis=1)[close.any(axis=0)]
         last = path[-1, :, :2]
         sx, sy = path[:, :, 0] - last[:, 0], path[:, :, 1] - last[:, 1]
         reach = float(np.sqrt(np.max(sx * sx + sy * sy)))

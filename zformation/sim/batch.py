@@ -34,6 +34,7 @@ from zformation.runlog import RunLogWriter
 from zformation.sim.memory_bus import MemoryBus, SimClock
 from zformation.viz.viewer import Viewer, write_log
 
+SMALL_FLEET = 32  # robots: at most this many, the state log's loops beat numpy passes
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
 
 
@@ -134,9 +135,12 @@ class _StateLog:
         self.topics = [""] * len(self.ids)  # each robot's key of its cell in self.cells
 
     def _cells(self, poses: np.ndarray) -> np.ndarray:
-        """Every robot's ``pose_cell`` (N, 2), numpy's cosines and sines checked against
-        math's (pose_cell's) where an offset point is within 1e-9 of a cell's border."""
+        """Every robot's ``pose_cell`` (N, 2); for a large fleet in one numpy pass, its
+        cosines and sines checked against math's where an offset point is within 1e-9 of a
+        cell's border."""
         offset, side = self.config.control.offset, self.side
+        if len(poses) <= SMALL_FLEET:
+            return np.array([pose_cell(pose, offset, side) for pose in poses.tolist()])
         q = np.empty((len(poses), 2))
         q[:, 0] = (poses[:, 0] + offset * np.cos(poses[:, 2])) / side
         q[:, 1] = (poses[:, 1] + offset * np.sin(poses[:, 2])) / side
@@ -158,7 +162,8 @@ class _StateLog:
             self.topics[i] = key
         self.cells = cells
         seen: list[tuple[Obstacle, ...]] = [()] * len(ids)
-        for i in np.flatnonzero(visible.any(axis=1)).tolist():
+        for i in (range(len(ids)) if len(ids) <= SMALL_FLEET
+                  else np.flatnonzero(visible.any(axis=1)).tolist()):
             mask = visible[i].tobytes()
             robot_seen = self.seen.get(mask)
             if robot_seen is None:
