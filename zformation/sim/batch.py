@@ -194,7 +194,7 @@ def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
         truth = Truth(k, t, ids, tuple(map(tuple, world.poses.tolist())))
         log.write(truth_key, t_ns, truth.encode())
         if viewer:
-            write_log(log, viewer.truth(truth, t_ns))
+            write_log(log, viewer.truth(truth, t_ns, world.poses))
         if k == config.ticks:
             break
         poses, visible = world.sensed_poses()

@@ -109,6 +109,7 @@ class Viewer:
             "truth": self.truth, "obstacles": self.set_obstacles,
             "events": lambda event, log_time: [self.event(event, log_time)],
             "links": lambda report, log_time: [self.links(report, log_time)]}
+        self.ids = config.ids
         self.columns = {rid: n for n, rid in enumerate(config.ids)}
         self.all_columns = np.arange(len(config.ids))
         self.frames = {rid: f"robot_{rid}" for rid in config.ids}
@@ -146,20 +147,25 @@ class Viewer:
         self.obstacles = obstacles
         return [self.world(log_time)]
 
-    def truth(self, truth: Truth, log_time: int) -> list[Out]:
+    def truth(self, truth: Truth, log_time: int, poses: np.ndarray | None = None) -> list[Out]:
         """What a tick's ground truth changes: transforms, plots, and at their rates the
-        scene (and robots and world when the fleet or the goal changed)."""
-        if truth.ids == self.config.ids:  # the whole fleet, in column order: no lookups
+        scene (and robots and world when the fleet or the goal changed); `poses`: the
+        truth's poses as an array (N, 3), if the caller has it."""
+        if truth.ids == self.ids:  # the whole fleet, in column order: no lookups
             ids, cols = truth.ids, self.all_columns
-            poses = np.array(truth.poses, dtype=float).reshape(-1, 3)
+            if poses is None:
+                poses = np.array(truth.poses, dtype=float).reshape(-1, 3)
         else:
             kept = [(self.columns[i], i, p) for i, p in zip(truth.ids, truth.poses, strict=True)
                     if i in self.columns]
             ids = tuple(i for _, i, _ in kept)
             cols = np.array([c for c, _, _ in kept], dtype=int)
             poses = np.array([p for _, _, p in kept], dtype=float).reshape(-1, 3)
-        xy = np.full((len(self.columns), 2), np.nan)
-        xy[cols] = poses[:, :2]
+        if cols is self.all_columns:
+            xy = poses[:, :2].copy()
+        else:  # the robots not in the truth as NaN
+            xy = np.full((len(self.columns), 2), np.nan)
+            xy[cols] = poses[:, :2]
         out = []
         if ids != self.drawn_ids:
             out.append(self.robots(ids, log_time))
@@ -169,11 +175,12 @@ class Viewer:
         if goal != self.drawn_goal:
             out.append(self.world(log_time, goal))
         if truth.tick % self.tf_stride == 0:
-            centre = (poses[:, :2] if cols is self.all_columns else xy[np.sort(cols)]).mean(
-                axis=0)  # over the columns in order, as before
+            present = poses[:, :2] if cols is self.all_columns else xy[np.sort(cols)]
+            centre = np.add.reduce(present, axis=0) / len(present)  # ndarray.mean's, bit for
+            frames = np.zeros((len(poses) + 1, 3))  # bit, over the columns in order
+            frames[:-1], frames[-1, :2] = poses, centre
             transforms = fg.frame_transforms_json(
-                log_time, [*(self.frames[i] for i in ids), FLEET_FRAME],
-                np.vstack([poses, (centre[0], centre[1], 0.0)]))
+                log_time, [*(self.frames[i] for i in ids), FLEET_FRAME], frames)
             out.append(Out("/viz/tf", TRANSFORMS, log_time, transforms))
             out += self._plots(truth, xy, centre, goal, log_time)
         if truth.tick % self.scene_stride == 0:
