@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from zformation.config import Config, parse_config
-from zformation.control.geometry import ObstacleSet
+from zformation.control.geometry import ObstacleSet, norms
 from zformation.control.pairs import close_pairs
 from zformation.net import keys
 from zformation.net.messages import Event, MessageError, is_counts
@@ -68,7 +68,7 @@ def judged_pairs(config: Config, final_xy: np.ndarray) -> np.ndarray:
 
 def pair_distances(xy: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """d_ij(t) for xy (T, N, 2) -> (T, P)."""
-    return np.linalg.norm(xy[:, pairs[:, 1]] - xy[:, pairs[:, 0]], axis=-1)
+    return norms(xy[:, pairs[:, 1]] - xy[:, pairs[:, 0]])
 
 
 def convergence_time(times: np.ndarray, dist: np.ndarray, final: np.ndarray) -> float | None:
@@ -240,7 +240,7 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         return float("inf"), 0
     if n <= 64:
         delta = xy[:, None, :, :] - xy[:, :, None, :]
-        gap = np.linalg.norm(delta, axis=-1)
+        gap = norms(delta)
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
@@ -253,7 +253,7 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
 
     pairs = cKDTree(np.hstack([frames, z])).query_pairs(reach, output_type="ndarray")
     pairs = np.sort(pairs.reshape(-1, 2), axis=1)
-    gaps = np.linalg.norm(frames[pairs[:, 0]] - frames[pairs[:, 1]], axis=1)
+    gaps = norms(frames[pairs[:, 0]] - frames[pairs[:, 1]])
     near = gaps < reach
     smallest = float(gaps[near].min()) if near.any() else float("inf")
     hits = pairs[gaps < collide]

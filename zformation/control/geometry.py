@@ -88,12 +88,22 @@ def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarr
     return out
 
 
+def norms(z: np.ndarray) -> np.ndarray:
+    """‖z‖ of vectors z (..., 2) over the last axis: np.linalg.norm's value, bit for bit,
+    without its reduction over an axis of two (some ten times slower on many vectors)."""
+    x, y = z[..., 0], z[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def _distances(p: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """‖p_i − c_k‖ for points (N, 2) and centres (K, 2) -> (N, K): np.linalg.norm's value,
     bit for bit, without its reduction over an axis of two."""
-    dx = p[:, 0, None] - centres[None, :, 0]
-    dy = p[:, 1, None] - centres[None, :, 1]
-    return np.sqrt(dx * dx + dy * dy)
+    dx = np.subtract.outer(np.ascontiguousarray(p[:, 0]), centres[:, 0])
+    dy = np.subtract.outer(np.ascontiguousarray(p[:, 1]), centres[:, 1])
+    dx *= dx  # in place: a large fleet's (N, K) temporaries cost more than the arithmetic
+    dy *= dy
+    dx += dy
+    return np.sqrt(dx, out=dx)
 
 
 def _point_in_polygon(p: np.ndarray, vertices: np.ndarray) -> np.ndarray:
@@ -219,7 +229,8 @@ class ObstacleSet:
         if cached is not None and cached[0] == key and cached[1] == p.shape:
             return cached[2]
         centres, radii = self._bounds()
-        gap = _distances(p, centres) - radii[None, :]
+        gap = _distances(p, centres)
+        gap -= radii[None, :]
         gap.flags.writeable = False  # shared by the callers of the same points
         self._gap_cache = (key, p.shape, gap)
         return gap

@@ -23,8 +23,9 @@ def _tree_pairs(points: np.ndarray, distance: float) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(points).query_pairs(distance, output_type="ndarray").reshape(-1, 2)
-    gap = np.linalg.norm(points[pairs[:, 1]] - points[pairs[:, 0]], axis=1)
-    return pairs[gap < distance]
+    x, y = points[:, 0], points[:, 1]
+    dx, dy = x[pairs[:, 1]] - x[pairs[:, 0]], y[pairs[:, 1]] - y[pairs[:, 0]]
+    return pairs[np.sqrt(dx * dx + dy * dy) < distance]  # np.linalg.norm's, bit for bit
 
 
 def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:

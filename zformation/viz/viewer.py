@@ -35,7 +35,7 @@ import orjson
 
 from zformation.analysis.metrics import judged_pairs
 from zformation.config import Config
-from zformation.control.geometry import Circle, Obstacle, Polygon, Segment
+from zformation.control.geometry import Circle, Obstacle, Polygon, Segment, norms
 from zformation.control.pairs import close_pairs
 from zformation.net import keys
 from zformation.net.messages import Event, LinkReport, MessageError, Truth
@@ -253,7 +253,7 @@ class Viewer:
                log_time: int) -> Out:
         """The neighbour graph (pairs closer than c) coloured by |d_ij − d*_ij|, and trails."""
         pairs = cols[close_pairs(xy[cols], self.config.control.interaction_range)]
-        d = np.linalg.norm(xy[pairs[:, 1]] - xy[pairs[:, 0]], axis=-1)
+        d = norms(xy[pairs[:, 1]] - xy[pairs[:, 0]])
         keep = np.argsort(d, kind="stable")[:self.config.viewer.max_edges]
         pairs, d = pairs[keep], d[keep]
         desired = self.d_star[pairs[:, 0], pairs[:, 1]]
@@ -272,7 +272,7 @@ class Viewer:
         around the barycentre `centre` of the robots present."""
         head = {"timestamp": fg.stamp(log_time), "t": truth.t, "tick": truth.tick}
         gap = xy[self.pairs[:, 1]] - xy[self.pairs[:, 0]]
-        d = np.sqrt(np.add.reduce(gap * gap, axis=-1))  # np.linalg.norm's, leaner
+        d = norms(gap)
         finite = np.isfinite(d)
         distances = dict(head)
         distances.update(zip(self.names, d.tolist(), strict=True) if finite.all() else
