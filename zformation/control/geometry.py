@@ -222,6 +222,13 @@ class ObstacleSet:
         obstacles' bounding circles (a cheap test; False says nothing)."""
         return bool(len(self.obstacles)) and bool(np.all(self._bound_gap(p) > distance))
 
+    def near_rows(self, p: np.ndarray, distance: float) -> np.ndarray:
+        """The rows i of points p (N, 2) that may be within `distance` of an obstacle (by
+        the bounding circles; the others surely are not)."""
+        if not len(self.obstacles):
+            return np.zeros(0, dtype=np.intp)
+        return np.flatnonzero((self._bound_gap(p) <= distance).any(axis=1))
+
     def _bound_gap(self, p: np.ndarray) -> np.ndarray:
         """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
         key = p.tobytes()  # the world asks twice a tick of the same truth (sense, collisions)

@@ -33,8 +33,10 @@ def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:
     order."""
     if len(points) <= DENSE_NEIGHBOUR_LIMIT:
         return np.argwhere(np.triu(_close_matrix(points, distance), 1))
+    n = len(points)
     pairs = _tree_pairs(points, distance)
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    key = np.sort(pairs[:, 0] * n + pairs[:, 1])  # i < j < n: keys in (i, j) order
+    return np.stack([key // n, key % n], axis=1)
 
 
 def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +49,6 @@ def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray
         i_idx, j_idx = np.nonzero(mask)
         return i_idx, j_idx
     pairs = _tree_pairs(p, interaction_range)
-    i_idx = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j_idx = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.argsort(i_idx * n + j_idx)
-    return i_idx[order], j_idx[order]
+    i, j = pairs[:, 0], pairs[:, 1]
+    key = np.sort(np.concatenate([i * n + j, j * n + i]))  # unique keys in (i, j) order
+    return key // n, key % n

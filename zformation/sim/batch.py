@@ -19,7 +19,7 @@ import numpy as np
 
 from zformation.agent.planner import Reference, fleet_view
 from zformation.config import Config
-from zformation.control.geometry import Obstacle
+from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
@@ -68,14 +68,29 @@ class _Fleet:
         p = offset_point(poses, c.offset)
         goal = c.goal_at(t) if self.reference is None else self.reference.update(
             t, *fleet_view(list(self.config.ids), poses, seen or [()] * len(poses), c.offset))
-        closest = world.obstacles.closest_points(p, c.d_obstacle)
-        push = obstacle_push(p, closest, visible, self.params)
+        push = self._push(p, visible, world.obstacles)
         i_idx, j_idx = neighbour_edges(p, c.interaction_range)
         d_alpha = None if self.sigma_d is None else self.sigma_d[i_idx, j_idx]
         u, self.integral = control_update(p, self.integral, push, i_idx, j_idx, goal,
                                           self.params, 1.0 / c.rate, d_alpha)
         self.velocity = u
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
+
+
+    def _push(self, p: np.ndarray, visible: np.ndarray, obstacles: ObstacleSet) -> np.ndarray:
+        """Every r_i (eq. 18); a large fleet's ``obstacle_push`` only on the robots whose
+        N_i^β may not be empty (each r_i is its own row's: the same values)."""
+        d_obstacle = self.config.control.d_obstacle
+        if len(p) <= SMALL_FLEET:
+            return obstacle_push(p, obstacles.closest_points(p, d_obstacle), visible,
+                                 self.params)
+        push = np.zeros_like(p)
+        rows = obstacles.near_rows(p, d_obstacle)
+        if len(rows):
+            near = p[rows]
+            push[rows] = obstacle_push(near, obstacles.closest_points(near, d_obstacle),
+                                       visible[rows], self.params)
+        return push
 
 
 def run_batch(config: Config, out: str | Path, local: bool = False,
