@@ -194,6 +194,8 @@ class ObstacleSet:
                 if len(rows):
                     out[rows, col] = self._single(col).closest_points(p[rows])[:, 0]
             return out
+        if len(self._circle_index) == k:  # circles only
+            return closest_point_on_circles(p, self._circle_center, self._circle_radius)
         out = np.zeros((n, k, 2))
         if len(self._circle_index):
             out[:, self._circle_index] = closest_point_on_circles(

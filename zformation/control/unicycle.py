@@ -27,10 +27,10 @@ def offset_velocity_to_unicycle(u: np.ndarray, theta: np.ndarray, offset: float,
     c, s = np.cos(theta), np.sin(theta)
     v = c * u[:, 0] + s * u[:, 1]
     omega = (-s * u[:, 0] + c * u[:, 1]) / offset
-    if v_max is not None:
-        v = np.clip(v, -v_max, v_max)
+    if v_max is not None:  # np.clip's value, without its wrapper
+        v = np.minimum(np.maximum(v, -v_max), v_max)
     if omega_max is not None:
-        omega = np.clip(omega, -omega_max, omega_max)
+        omega = np.minimum(np.maximum(omega, -omega_max), omega_max)
     out = np.empty((len(u), 2))
     out[:, 0], out[:, 1] = v, omega
     return out
