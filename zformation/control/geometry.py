@@ -231,6 +231,17 @@ class ObstacleSet:
             return np.zeros(0, dtype=np.intp)
         return np.flatnonzero((self._bound_gap(p) <= distance).any(axis=1))
 
+    def closer_than(self, p: np.ndarray, distance: float) -> np.ndarray:
+        """(N, K) bool: ``clearance(p, distance) < distance``, the same booleans, with the
+        exact clearances of only the points whose bounding gaps come within it."""
+        if len(p) * len(self.obstacles) > PRUNE_ABOVE:
+            return self.clearance(p, distance) < distance
+        out = np.zeros((len(p), len(self.obstacles)), dtype=bool)
+        rows = self.near_rows(p, distance + 1e-9)  # bounding gaps are never farther
+        if len(rows):
+            out[rows] = self.clearance(p[rows]) < distance
+        return out
+
     def _bound_gap(self, p: np.ndarray) -> np.ndarray:
         """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
         key = p.tobytes()  # the world asks twice a tick of the same truth (sense, collisions)

@@ -57,9 +57,8 @@ class CollisionMonitor:
         if len(self.obstacles):
             # large fleets: obstacle contact on the tick's last pose (robots move ~2 cm a tick)
             frames = path if n <= DENSE_NEIGHBOUR_LIMIT else path[-1:]
-            clearance = self.obstacles.clearance(frames[..., :2].reshape(-1, 2), self.radius)
-            rows, cols = np.nonzero((clearance.reshape(len(frames), n, -1)
-                                     < self.radius).any(axis=0))
+            touch = self.obstacles.closer_than(frames[..., :2].reshape(-1, 2), self.radius)
+            rows, cols = np.nonzero(touch.reshape(len(frames), n, -1).any(axis=0))
             now.update(zip(repeat("obstacle"), ids[rows].tolist(), cols.tolist()))
         if not now and not self._active:  # the usual case: nothing touches
             return []
