@@ -8,7 +8,7 @@ at 100 ms and 20 % loss: the cores on the in-memory bus). A figure is the median
 it, e.g. `git archive REV zformation | tar -x -C SRC`, on PYTHONPATH), alternating run by
 run with the current code in the same session, and reports the ratio of the medians.
 Usage: python bench/bench_batch.py [--sizes 4,16,64,256,1024] [--per-robot-sizes 4,16,64]
-       [--baseline SRC] [--repeat 3] [--out bench/results/batch.json]
+       [--baseline SRC] [--other SRC] [--repeat 3] [--out bench/results/batch.json]
 """
 
 from __future__ import annotations
@@ -129,6 +129,8 @@ def main() -> None:
     parser.add_argument("--sizes", default="4,16,64,256,1024")
     parser.add_argument("--per-robot-sizes", default="4,16,64")
     parser.add_argument("--baseline", help="a checkout of the older code to run beside")
+    parser.add_argument("--other", help="a further checkout run beside, as `other` (e.g. "
+                        "the main branch's code, where --baseline is an older one)")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--out", default="bench/results/batch.json")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
@@ -144,7 +146,8 @@ def main() -> None:
                          if args.full or args.lean else
                          one(args.one, args.duration, args.impaired)))
         return
-    codes = {"current": None, **({"baseline": args.baseline} if args.baseline else {})}
+    codes = {"current": None, **({"baseline": args.baseline} if args.baseline else {}),
+             **({"other": args.other} if args.other else {})}
     modes = ("full", "lean") if args.whole else (None,)
     plan = [("vectorised", n, 60.0 if n <= 64 else 20.0 if n <= 256 else 10.0, mode)
             for n in map(int, filter(None, args.sizes.split(","))) for mode in modes]
@@ -162,11 +165,12 @@ def main() -> None:
         row = {"path": path, "robots": n, "duration": duration,
                **({"log": mode} if mode else {}),
                **{code: summary(r, duration) for code, r in runs.items()}}
-        if args.baseline:
-            row["ratio"] = {"ticks_per_second": row["current"]["ticks_per_second"]
-                            / row["baseline"]["ticks_per_second"],
+        for code, key in (("baseline", "ratio"), ("other", "ratio_other")):
+            if code in codes:
+                row[key] = {"ticks_per_second": row["current"]["ticks_per_second"]
+                            / row[code]["ticks_per_second"],
                             "ticks_per_cpu_second": row["current"]["ticks_per_cpu_second"]
-                            / row["baseline"]["ticks_per_cpu_second"]}
+                            / row[code]["ticks_per_cpu_second"]}
         rows.append(row)
         line = "  ".join(f"{code} {s['ticks_per_second']:8.1f} ticks/s "
                          f"({s['ticks_per_cpu_second']:8.1f} per CPU s), "
@@ -174,6 +178,8 @@ def main() -> None:
                          for code, s in ((c, row[c]) for c in codes))
         ratio = (f"  ratio {row['ratio']['ticks_per_second']:.2f} "
                  f"({row['ratio']['ticks_per_cpu_second']:.2f} CPU)" if args.baseline else "")
+        ratio += (f"  against other {row['ratio_other']['ticks_per_second']:.2f}"
+                  if args.other else "")
         print(f"{path:10s} {n:5d} robots {mode or '':4s}: {line}{ratio}", flush=True)
     machine["load_average_end"] = os.getloadavg()[0]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
