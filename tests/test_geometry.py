@@ -279,3 +279,16 @@ def test_surely_beyond_never_says_so_of_a_near_obstacle():
     assert not obstacles.surely_beyond(np.array([[0.0, 2.4]]), 1.5)  # 1.4 m from the circle
     assert obstacles.surely_beyond(np.array([[0.0, -2.6]]), 1.5)
     assert not ObstacleSet([]).surely_beyond(np.zeros((1, 2)), 1.0)
+
+
+@pytest.mark.parametrize("count", [7, 900])  # below and above the pruning threshold
+def test_closer_than_is_clearance_below_the_distance(count):
+    """ObstacleSet.closer_than gives clearance(p, d) < d's booleans exactly, obstacles of
+    every kind, points inside, near and far."""
+    rng = np.random.default_rng(count)
+    obstacles = ObstacleSet([Circle((1.0, 1.0), 0.8), Segment((-3.0, 0.0), (-1.0, 2.0)),
+                             Polygon(((2.0, -3.0), (4.0, -3.0), (3.0, -1.0))),
+                             Circle((-2.0, -2.0), 0.3), Circle((5.0, 5.0), 1.0)])
+    p = rng.uniform(-6.0, 7.0, (count, 2))
+    for d in (0.05, 0.3, 1.0):
+        assert np.array_equal(obstacles.closer_than(p, d), obstacles.clearance(p, d) < d)

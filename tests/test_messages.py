@@ -6,6 +6,7 @@ from __future__ import annotations
 import zlib
 from unittest import mock
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,6 +20,7 @@ from zformation.net.messages import (
     Sense,
     State,
     Truth,
+    encode_states,
     pack,
     unpack,
 )
@@ -140,3 +142,19 @@ def test_near_misses_decode_as_the_full_validation(message):
 @pytest.mark.parametrize("message", BASES, ids=FAST.values())
 def test_what_the_senders_write_takes_the_fast_path(message):
     assert getattr(messages, FAST[type(message)])(unpack(message.encode())) == message
+
+
+@given(st.lists(st.tuples(st.integers(0, 70000),
+                          st.lists(st.floats(allow_nan=False, width=64), min_size=5,
+                                   max_size=5)), min_size=1, max_size=6),
+       st.integers(0, 1 << 20), st.floats(0.0, 1e6), st.booleans())
+def test_states_from_arrays_are_each_states_bytes(robots, tick, t, sees):
+    """encode_states, the batch run's states of a tick from arrays, writes every State's
+    own encoding, byte for byte (ids of every msgpack width, any floats, obstacles)."""
+    ids = [rid for rid, _ in robots]
+    values = np.array([v for _, v in robots], dtype=float)
+    seen = (Circle((1.0, 2.0), 0.5), Segment((0.0, 0.0), (1.0, -1.0)))
+    obstacles = [seen if sees and k % 2 else () for k in range(len(ids))]
+    got = encode_states(ids, tick, t, tick + 1, values[:, :3], obstacles, values[:, 3:], t)
+    assert got == [State(rid, tick, t, tick + 1, tuple(v[:3]), obs, tuple(v[3:]), t).encode()
+                   for rid, v, obs in zip(ids, values.tolist(), obstacles, strict=True)]

@@ -373,3 +373,22 @@ def test_a_long_recording_keeps_little_per_chunk(tmp_path):
         summary = reader.get_summary()
         assert summary is not None and len(summary.chunk_indexes) >= 400
         assert sum(1 for _ in reader.iter_messages()) == 400 * 69
+
+
+def test_writes_of_one_time_at_once_make_the_same_file(tmp_path):
+    """RunLogWriter.write_many is write after write: the same file, byte for byte, with new
+    channels among the topics and chunks closing in the middle of a batch."""
+    from zformation.runlog import RunLogWriter
+
+    batches = [(t, [f"zf/a/robot/{(t + k) % 7}/state" for k in range(5)],
+                [bytes([t % 256, k]) * (20 + k) for k in range(5)]) for t in range(60)]
+    for name, many in (("one.mcap", False), ("many.mcap", True)):
+        with RunLogWriter(tmp_path / name, "{}", chunk_size=700) as log:
+            for t, topics, payloads in batches:
+                if many:
+                    log.write_many(topics, t * 1000, payloads)
+                else:
+                    for topic, payload in zip(topics, payloads, strict=True):
+                        log.write(topic, t * 1000, payload)
+            assert log.written == 300
+    assert (tmp_path / "one.mcap").read_bytes() == (tmp_path / "many.mcap").read_bytes()

@@ -303,7 +303,9 @@ class RunLogWriter:
     def write_many(self, topics: list[str], log_time_ns: int, payloads: list[bytes]) -> None:
         """``write`` of each (topic, payload) in turn, at one log time: the same file."""
         known, sequence = self._channels, self._sequence
-        channels, sequences, datas = [], [], []
+        channels: list[int] = []
+        sequences: list[int] = []
+        datas: list[bytes] = []
         for topic, data in zip(topics, payloads, strict=True):
             channel = known.get(topic)
             if channel is None:  # its channel record goes before its message
