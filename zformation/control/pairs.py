@@ -23,8 +23,9 @@ def _tree_pairs(points: np.ndarray, distance: float) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(points).query_pairs(distance, output_type="ndarray").reshape(-1, 2)
-    gap = np.linalg.norm(points[pairs[:, 1]] - points[pairs[:, 0]], axis=1)
-    return pairs[gap < distance]
+    x, y = points[:, 0], points[:, 1]
+    dx, dy = x[pairs[:, 1]] - x[pairs[:, 0]], y[pairs[:, 1]] - y[pairs[:, 0]]
+    return pairs[np.sqrt(dx * dx + dy * dy) < distance]  # np.linalg.norm's, bit for bit
 
 
 def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:
@@ -32,8 +33,10 @@ def close_pairs(points: np.ndarray, distance: float) -> np.ndarray:
     order."""
     if len(points) <= DENSE_NEIGHBOUR_LIMIT:
         return np.argwhere(np.triu(_close_matrix(points, distance), 1))
+    n = len(points)
     pairs = _tree_pairs(points, distance)
-    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+    key = np.sort(pairs[:, 0] * n + pairs[:, 1])  # i < j < n: keys in (i, j) order
+    return np.stack([key // n, key % n], axis=1)
 
 
 def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray, np.ndarray]:
@@ -46,7 +49,6 @@ def neighbour_edges(p: np.ndarray, interaction_range: float) -> tuple[np.ndarray
         i_idx, j_idx = np.nonzero(mask)
         return i_idx, j_idx
     pairs = _tree_pairs(p, interaction_range)
-    i_idx = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    j_idx = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    order = np.argsort(i_idx * n + j_idx)
-    return i_idx[order], j_idx[order]
+    i, j = pairs[:, 0], pairs[:, 1]
+    key = np.sort(np.concatenate([i * n + j, j * n + i]))  # unique keys in (i, j) order
+    return key // n, key % n

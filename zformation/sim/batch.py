@@ -19,7 +19,7 @@ import numpy as np
 
 from zformation.agent.planner import Reference, fleet_view
 from zformation.config import Config
-from zformation.control.geometry import Obstacle
+from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
@@ -27,13 +27,14 @@ from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
 from zformation.net.cells import Cell, pose_cell
-from zformation.net.messages import Event, State, Truth, encode_obstacles
+from zformation.net.messages import Event, Truth, encode_obstacles, encode_states
 from zformation.net.plan_message import PlanMessage
 from zformation.physics.world import World
 from zformation.runlog import RunLogWriter
 from zformation.sim.memory_bus import MemoryBus, SimClock
 from zformation.viz.viewer import Viewer, write_log
 
+SMALL_FLEET = 32  # robots: at most this many, the state log's loops beat numpy passes
 BATCH_CHUNK = 4 << 20  # bytes: big chunks, fewer per-channel index records (no crash to survive)
 
 
@@ -67,14 +68,29 @@ class _Fleet:
         p = offset_point(poses, c.offset)
         goal = c.goal_at(t) if self.reference is None else self.reference.update(
             t, *fleet_view(list(self.config.ids), poses, seen or [()] * len(poses), c.offset))
-        closest = world.obstacles.closest_points(p, c.d_obstacle)
-        push = obstacle_push(p, closest, visible, self.params)
+        push = self._push(p, visible, world.obstacles)
         i_idx, j_idx = neighbour_edges(p, c.interaction_range)
         d_alpha = None if self.sigma_d is None else self.sigma_d[i_idx, j_idx]
         u, self.integral = control_update(p, self.integral, push, i_idx, j_idx, goal,
                                           self.params, 1.0 / c.rate, d_alpha)
         self.velocity = u
         return offset_velocity_to_unicycle(u, poses[:, 2], c.offset, c.v_max, c.omega_max)
+
+
+    def _push(self, p: np.ndarray, visible: np.ndarray, obstacles: ObstacleSet) -> np.ndarray:
+        """Every r_i (eq. 18); a large fleet's ``obstacle_push`` only on the robots whose
+        N_i^β may not be empty (each r_i is its own row's: the same values)."""
+        d_obstacle = self.config.control.d_obstacle
+        if len(p) <= SMALL_FLEET:
+            return obstacle_push(p, obstacles.closest_points(p, d_obstacle), visible,
+                                 self.params)
+        push = np.zeros_like(p)
+        rows = obstacles.near_rows(p, d_obstacle)
+        if len(rows):
+            near = p[rows]
+            push[rows] = obstacle_push(near, obstacles.closest_points(near, d_obstacle),
+                                       visible[rows], self.params)
+        return push
 
 
 def run_batch(config: Config, out: str | Path, local: bool = False,
@@ -127,25 +143,50 @@ class _StateLog:
     def __init__(self, config: Config, log: RunLogWriter):
         self.log, self.config = log, config
         self.side = config.runtime.cell_side(config.control.interaction_range)
+        self.ids = config.ids
         self.keys: dict[tuple[int, Cell], str] = {}
         self.seen: dict[bytes, tuple[Obstacle, ...]] = {}  # robots seeing the same obstacles
+        self.cells = np.full((len(self.ids), 2), np.iinfo(np.int64).min)  # none yet
+        self.topics = [""] * len(self.ids)  # each robot's key of its cell in self.cells
+
+    def _cells(self, poses: np.ndarray) -> np.ndarray:
+        """Every robot's ``pose_cell`` (N, 2); for a large fleet in one numpy pass, its
+        cosines and sines checked against math's where an offset point is within 1e-9 of a
+        cell's border."""
+        offset, side = self.config.control.offset, self.side
+        if len(poses) <= SMALL_FLEET:
+            return np.array([pose_cell(pose, offset, side) for pose in poses.tolist()])
+        q = np.empty((len(poses), 2))
+        q[:, 0] = (poses[:, 0] + offset * np.cos(poses[:, 2])) / side
+        q[:, 1] = (poses[:, 1] + offset * np.sin(poses[:, 2])) / side
+        cells = np.floor(q).astype(np.int64)
+        for i in np.flatnonzero((np.abs(q - np.round(q)) < 1e-9).any(axis=1)):
+            cells[i] = pose_cell(poses[i].tolist(), offset, side)
+        return cells
 
     def write(self, k: int, t: float, t_ns: int, poses: np.ndarray, visible: np.ndarray,
               velocity: np.ndarray) -> None:
-        offset, side, fleet = self.config.control.offset, self.side, self.config.scenario.name
-        obstacles = self.config.obstacles
-        for rid, pose, row, v in zip(self.config.ids, poses.tolist(), visible,
-                                     velocity.tolist(), strict=True):
-            cell = pose_cell(pose, offset, side)
-            key = self.keys.get((rid, cell))
+        fleet, obstacles, ids, known = self.config.scenario.name, self.config.obstacles, \
+            self.ids, self.keys
+        cells = self._cells(poses)
+        for i in np.flatnonzero((cells != self.cells).any(axis=1)).tolist():
+            cell = (int(cells[i, 0]), int(cells[i, 1]))
+            key = known.get((ids[i], cell))
             if key is None:
-                key = self.keys[rid, cell] = keys.state_key(fleet, rid, cell)
-            mask = row.tobytes()
-            seen = self.seen.get(mask)
-            if seen is None:
-                seen = self.seen[mask] = tuple(obstacles[j] for j in np.flatnonzero(row))
-            self.log.write(key, t_ns, State(rid, k, t, k + 1, tuple(pose), seen, tuple(v),
-                                            t).encode())
+                key = known[ids[i], cell] = keys.state_key(fleet, ids[i], cell)
+            self.topics[i] = key
+        self.cells = cells
+        seen: list[tuple[Obstacle, ...]] = [()] * len(ids)
+        for i in (range(len(ids)) if len(ids) <= SMALL_FLEET
+                  else np.flatnonzero(visible.any(axis=1)).tolist()):
+            mask = visible[i].tobytes()
+            robot_seen = self.seen.get(mask)
+            if robot_seen is None:
+                robot_seen = self.seen[mask] = tuple(obstacles[j]
+                                                     for j in np.flatnonzero(visible[i]))
+            seen[i] = robot_seen
+        self.log.write_many(self.topics, t_ns, encode_states(ids, k, t, k + 1, poses, seen,
+                                                             velocity, t))
 
 
 def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
@@ -168,7 +209,7 @@ def _run_fleet(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
         truth = Truth(k, t, ids, tuple(map(tuple, world.poses.tolist())))
         log.write(truth_key, t_ns, truth.encode())
         if viewer:
-            write_log(log, viewer.truth(truth, t_ns))
+            write_log(log, viewer.truth(truth, t_ns, world.poses))
         if k == config.ticks:
             break
         poses, visible = world.sensed_poses()
