@@ -80,6 +80,14 @@ def test_circle_point_at_centre_is_defined():
     assert clearance[0, 0] == pytest.approx(-0.7)
 
 
+def test_circle_point_next_to_its_centre_lands_on_the_boundary():
+    """Offsets whose squares underflow (Hypothesis found 2.1e-159) give no coarse unit
+    vector: the point takes the centre's direction, exactly on the circle."""
+    q = closest_point_on_circles(np.array([[0.0, 2.1071443887626553e-159]]),
+                                 np.zeros((1, 2)), np.array([1.0]))
+    assert np.linalg.norm(q[0, 0]) == 1.0
+
+
 def test_several_circles_at_once():
     p = np.array([[0.0, 0.0], [10.0, 0.0]])
     centres = np.array([[2.0, 0.0], [0.0, 5.0], [10.0, 3.0]])

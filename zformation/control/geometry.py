@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CENTRE_TOLERANCE = 1e-150  # m: nearer a circle's centre, a point takes the direction +x
+
 
 @dataclass(frozen=True)
 class Circle:
@@ -74,13 +76,15 @@ def closest_point_on_circles(p: np.ndarray, center: np.ndarray, radius: np.ndarr
     """y + R (p − y)/‖p − y‖ for circles (C,) and points (N, 2) -> (N, C, 2); with `paired`,
     point m and circle m only (N = C) -> (N, 2).
 
-    A point at the exact centre takes the direction +x, so the result is always defined.
+    A point at the centre takes the direction +x, so the result is always defined; so does
+    one within 1e-150 of it, whose squared offsets would underflow to subnormals and give
+    ‖p − y‖ too coarse for a unit vector (off by 2e-7 at 1e-159).
     """
     if not paired:
         p, center, radius = p[:, None, :], center[None, :, :], radius[None, :]
     dx, dy = p[..., 0] - center[..., 0], p[..., 1] - center[..., 1]
     norm = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm's value, without its reduction
-    away = norm > 0.0
+    away = norm > CENTRE_TOLERANCE
     safe = np.where(away, norm, 1.0)
     out = np.empty(dx.shape + (2,))
     out[..., 0] = center[..., 0] + radius * np.where(away, dx / safe, 1.0)
@@ -147,6 +151,7 @@ class ObstacleSet:
         self._seg_start = np.array(starts, dtype=float).reshape(-1, 2)
         self._seg_end = np.array(ends, dtype=float).reshape(-1, 2)
         self._seg_owner = np.array(owner, dtype=np.intp)
+        self._gap_cache: tuple[bytes, tuple[int, ...], np.ndarray] | None = None  # _bound_gap
 
     def __len__(self) -> int:
         return len(self.obstacles)
@@ -245,7 +250,7 @@ class ObstacleSet:
     def _bound_gap(self, p: np.ndarray) -> np.ndarray:
         """(N, K) distance from p_i to obstacle k's bounding circle (exact for circles)."""
         key = p.tobytes()  # the world asks twice a tick of the same truth (sense, collisions)
-        cached = getattr(self, "_gap_cache", None)
+        cached = self._gap_cache
         if cached is not None and cached[0] == key and cached[1] == p.shape:
             return cached[2]
         centres, radii = self._bounds()
