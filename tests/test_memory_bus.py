@@ -37,7 +37,8 @@ def bus_run(config: Config) -> tuple[WorldCore, list[RobotCore], list[tuple[str,
     world = WorldCore(config, "lockstep", clock)
     robots = [RobotCore(config, rid, clock) for rid in config.ids]
     recorded: list[tuple[str, float, bytes]] = []
-    MemoryBus(world, robots, clock, lambda *message: recorded.append(message)).run()
+    MemoryBus(world, robots, clock,
+              lambda key, t, item: recorded.append((key, t, item.payload))).run()
     return world, robots, recorded
 
 

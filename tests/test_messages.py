@@ -3,14 +3,16 @@ build the same message; anything else goes through that validation."""
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from unittest import mock
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zformation.control.geometry import Circle, Segment
+from zformation.control.geometry import Circle, Polygon, Segment
 from zformation.net import messages
 from zformation.net.messages import (
     CRC_TAIL,
@@ -140,3 +142,53 @@ def test_near_misses_decode_as_the_full_validation(message):
 @pytest.mark.parametrize("message", BASES, ids=FAST.values())
 def test_what_the_senders_write_takes_the_fast_path(message):
     assert getattr(messages, FAST[type(message)])(unpack(message.encode())) == message
+
+
+# -- a message taken as it was made (the batch's bus): plain only if its bytes decode to it
+ODD = st.one_of(st.sampled_from(NEAR), st.builds(np.float64, FLOAT), st.integers(-2, 3))
+
+
+def field(good: st.SearchStrategy) -> st.SearchStrategy:
+    return st.one_of(good, good, good, ODD)
+
+
+def vector(n: int) -> st.SearchStrategy:
+    return field(st.tuples(*[field(FLOAT)] * n) | st.lists(FLOAT, min_size=n, max_size=n))
+
+
+OBSTACLE_MADE = st.one_of(
+    st.builds(Circle, vector(2), field(st.floats(0.1, 2.0))),
+    st.builds(Segment, vector(2), vector(2)),
+    st.builds(Polygon, field(st.lists(vector(2), min_size=2, max_size=4).map(tuple))))
+OBSTACLES_MADE = field(st.lists(OBSTACLE_MADE, max_size=3).map(tuple))
+NATURAL = field(st.integers(0, 5))
+MADE = {
+    Sense: st.builds(Sense, NATURAL, NATURAL, field(FLOAT), vector(3), OBSTACLES_MADE,
+                     field(st.sampled_from(["lockstep", "realtime"])),
+                     field(st.lists(NATURAL, max_size=3).map(tuple))),
+    State: st.builds(State, NATURAL, NATURAL, field(FLOAT), NATURAL, vector(3), OBSTACLES_MADE,
+                     vector(2), field(FLOAT)),
+    Command: st.builds(Command, NATURAL, NATURAL, field(FLOAT), vector(2)),
+    Truth: st.builds(Truth, NATURAL, field(FLOAT), field(st.lists(NATURAL, max_size=3).map(tuple)),
+                     field(st.lists(vector(3), max_size=3).map(tuple)))}
+
+
+@pytest.mark.parametrize("kind", list(MADE), ids=[k.__name__ for k in MADE])
+@settings(max_examples=400, deadline=None)
+@given(data=st.data())
+def test_a_plain_message_is_what_its_bytes_decode_to(kind, data):
+    """Every field of the type decoding gives (repr tells 1 from 1.0, a list from a tuple,
+    numpy's float from Python's): what lets the bus hand a core the message itself."""
+    message = data.draw(MADE[kind])
+    if message.plain():
+        assert repr(kind.decode(message.encode())) == repr(message)
+
+
+@pytest.mark.parametrize("message", BASES, ids=FAST.values())
+def test_what_the_senders_write_is_plain(message):
+    polygon = Polygon(((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)))
+    assert message.plain()
+    if hasattr(message, "obstacles"):
+        with_polygon = dataclasses.replace(message, obstacles=(*message.obstacles, polygon))
+        assert with_polygon.plain() and type(message).decode(with_polygon.encode()) == with_polygon
+    assert not dataclasses.replace(message, t=float("nan")).plain()

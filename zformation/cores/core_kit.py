@@ -1,10 +1,32 @@
 """What the pure cores (robot_core, world_core) share, with no Zenoh: the clock they are
-given and the count of what they reject."""
+given, the count of what they reject and what they hand out to publish."""
 
 from __future__ import annotations
 
 import time
 from collections import Counter
+from typing import Protocol
+
+
+class Message(Protocol):
+    def encode(self) -> bytes: ...
+
+
+class Published:
+    """A message to publish, its bytes (``payload``) made on first use: a shell publishes
+    them, an in-process bus may hand ``message`` itself to the core it is for. Made from
+    bytes, there is no message."""
+
+    __slots__ = ("message", "payload")
+    message: Message | None
+    payload: bytes
+
+    def __getattr__(self, name: str) -> bytes:
+        """Only for an attribute not set: ``payload``, encoded once; then it is set."""
+        if name != "payload" or self.message is None:
+            raise AttributeError(name)
+        self.payload = self.message.encode()
+        return self.payload
 
 
 class Clock:

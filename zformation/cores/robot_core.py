@@ -23,7 +23,7 @@ from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
 from zformation.agent.robot import RobotController
 from zformation.config import Config
-from zformation.cores.core_kit import Clock, Rejections
+from zformation.cores.core_kit import Clock, Published, Rejections
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
@@ -43,26 +43,29 @@ def _pose_cell(pose: tuple[float, ...], offset: float, side: float) -> cells.Cel
     return cells.pose_cell(pose, offset, side)
 
 
-class Out(NamedTuple):
-    """Something to publish: leaf in "state", "cmd", "links" (the state in `cell`; a
-    command also as its (v, ω), for a body that speaks another format)."""
+class Out(Published):
+    """Something to publish: leaf in "state", "cmd", "links", its `message` (the bytes made
+    on first use); the state in `cell`, a command also as its (v, ω), for a body that
+    speaks another format."""
 
-    leaf: str
-    payload: bytes
-    cell: cells.Cell | None = None
-    cmd: tuple[float, float] | None = None
+    __slots__ = ("leaf", "cell", "cmd")
+
+    def __init__(self, leaf: str, message: State | Command | LinkReport,
+                 cell: cells.Cell | None = None, cmd: tuple[float, float] | None = None):
+        self.leaf, self.message, self.cell, self.cmd = leaf, message, cell, cmd
 
 
 @dataclass(frozen=True)
 class Tick:
     """The tick the robot is in: the world's sense, the cell of our offset point there, the
-    state we shared (`seq` its number) and the command we sent (None: not yet)."""
+    state we shared (`seq` its number) and the command we sent (None: not yet), each as
+    published (its bytes made once)."""
 
     sense: Sense
     cell: cells.Cell
-    state: bytes
+    state: Out
     seq: int
-    cmd: bytes | None = None
+    cmd: Out | None = None
 
 
 @dataclass
@@ -231,16 +234,15 @@ class RobotCore:
         tick = self.tick
         if verdict == "tick" or tick is None:
             return self._new_tick(sense, policy)
-        again = [Out("state", tick.state, tick.cell)]
-        return again + ([Out("cmd", tick.cmd)] if tick.cmd is not None else self._command())
+        return [tick.state] + ([tick.cmd] if tick.cmd is not None else self._command())
 
     def _new_tick(self, sense: Sense, policy: Policy) -> list[Out]:
         seq = 1 if self.tick is None else self.tick.seq + 1
         velocity = (float(self.controller.velocity[0]), float(self.controller.velocity[1]))
-        own = State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles, velocity,
-                    self.clock.wall()).encode()
-        tick = self.tick = Tick(sense, _pose_cell(tuple(sense.pose), self.offset, self.side),
-                                own, seq)
+        cell = _pose_cell(tuple(sense.pose), self.offset, self.side)
+        own = Out("state", State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles,
+                                 velocity, self.clock.wall()), cell)
+        tick = self.tick = Tick(sense, cell, own, seq)
         self.cells = self._subscription(sense.pose)
         heard = self.heard = policy.heard(tick)
         self._offer(policy.start(tick), tick)
@@ -248,7 +250,7 @@ class RobotCore:
         for state, payload, cell, at in held.values():
             if heard is None or cell in heard:
                 self._take(state, payload, cell, at, policy, tick)
-        return [Out("state", own, tick.cell)] + self._command()
+        return [own] + self._command()
 
     def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None,
                  state: State | None = None) -> list[Out]:
@@ -362,7 +364,7 @@ class RobotCore:
             return []
         decision = policy.timer(tick, self.world_alive)
         if isinstance(decision, Resend):
-            return [Out("state", tick.state, tick.cell)]
+            return [tick.state]
         if isinstance(decision, Silence):
             self.log(f"no sense from the world for {decision.timeout:g} s" if decision.silent
                      else "senses from the world again")
@@ -392,9 +394,9 @@ class RobotCore:
         views = receiver.views(ask.now, ask.members, ages)
         cmd = self.controller.step(sense.pose, sense.obstacles, views, sense.t)
         v_omega = (float(cmd[0]), float(cmd[1]))
-        payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
-        self.tick = Tick(sense, tick.cell, tick.state, tick.seq, payload)
-        out = [Out("cmd", payload, cmd=v_omega)]
+        command = Out("cmd", Command(self.id, sense.tick, sense.t, v_omega), cmd=v_omega)
+        self.tick = Tick(sense, tick.cell, tick.state, tick.seq, command)
+        out = [command]
         if report_due(sense.tick, self.id, self.report_every):
             out.append(self.link_report())
         return out
@@ -404,7 +406,7 @@ class RobotCore:
         counts.reported = counts.rejected.total
         t = self.tick.sense.t if self.tick is not None else 0.0
         return Out("links", LinkReport(self.id, t, self.receiver.diagnostics(),
-                                       counts.rejected.to_dict(), counts.delivered).encode())
+                                       counts.rejected.to_dict(), counts.delivered))
 
 
 class Lockstep:

@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from zformation.config import Config
 from zformation.config.links import LinkParams, apply_change
-from zformation.cores.core_kit import Clock, Rejections
+from zformation.cores.core_kit import Clock, Message, Published, Rejections
 from zformation.errors import ConfigError
 from zformation.net import keys
 from zformation.net.cells import pose_cell, window
@@ -55,12 +54,16 @@ LATENCY_RATIO = 1.01  # between latency bins' edges: at most about 1,600 bins up
 LOG_RATIO = math.log(LATENCY_RATIO)
 
 
-@dataclass(frozen=True)
-class Put:
-    """Something to publish: `payload` on `key`."""
+class Put(Published):
+    """Something to publish on `key`: `payload`, or `message` with its bytes made on first
+    use."""
 
-    key: str
-    payload: bytes
+    __slots__ = ("key",)
+
+    def __init__(self, key: str, payload: bytes | None = None, message: Message | None = None):
+        self.key, self.message = key, message
+        if payload is not None:
+            self.payload = payload
 
 
 class WorldSim:
@@ -78,13 +81,13 @@ class WorldSim:
 
     def truth(self, tick: int) -> Put:
         world = self.world
-        return Put(self.truth_key, Truth(tick, world.t, self.ids,
-                                         tuple(map(tuple, world.poses.tolist()))).encode())
+        return Put(self.truth_key, message=Truth(tick, world.t, self.ids,
+                                                 tuple(map(tuple, world.poses.tolist()))))
 
     def advance(self, duration: float, steps: int) -> list[Put]:
         """Integrate under the held commands; a collision event for each that begins."""
         path = self.world.advance(duration, steps)
-        return [Put(self.events_key, e.encode()) for e in self.monitor.check(path, self.world.t)]
+        return [Put(self.events_key, message=e) for e in self.monitor.check(path, self.world.t)]
 
 
 def sense_phases(config: Config) -> dict[int, float]:
@@ -120,6 +123,7 @@ class WorldCore:
         self.config, self.clock_kind, self.clock = config, clock_kind, clock or Clock()
         self.expect_recorder, self.log, self.emit = expect_recorder, log, emit
         self.fleet = config.scenario.name
+        self.sense_keys = {rid: keys.robot_key(self.fleet, rid, "sense") for rid in config.ids}
         self.sim = WorldSim(config)
         self.world = self.sim.world
         self.dt = 1.0 / config.control.rate
@@ -144,12 +148,18 @@ class WorldCore:
         """A robot's command, as it came on `key`."""
         if self.phase in ("ended", "failed"):
             return []
-        parsed = keys.parse_robot_key(key)
         try:
             cmd = Command.decode(payload)
         except MessageError as exc:
             self.rejected.add(exc.reason)
             return []
+        return self.take_command(key, cmd)
+
+    def take_command(self, key: str, cmd: Command) -> list[Put]:
+        """A robot's command on `key`, decoded (or, on an in-process bus, as it was made)."""
+        if self.phase in ("ended", "failed"):
+            return []
+        parsed = keys.parse_robot_key(key)
         if parsed is None or parsed[0] != cmd.id:
             self.rejected.add("id_mismatch")
         elif cmd.id not in self.alive:
@@ -263,11 +273,11 @@ class WorldCore:
         out = [Put(keys.world_key(self.fleet, "obstacles"), obstacles)]
         plan = first_plan(self.config)  # every robot computes it too: this copy is for the log
         if plan is not None:
-            out.append(Put(keys.world_key(self.fleet, "plan"), plan.encode()))
+            out.append(Put(keys.world_key(self.fleet, "plan"), message=plan))
             self.log(plan.summary())
         self.log(f"{self.clock_kind} run of {self.config.scenario.duration:g} s with robots "
                  f"{sorted(self.alive)}")
-        out += [Put(self.sim.events_key, event.encode()) for event in self.early_events]
+        out += [Put(self.sim.events_key, message=event) for event in self.early_events]
         self.phase = "running"
         out += self.event("start", None, clock=self.clock_kind, robots=sorted(self.alive))
         if self.config.ticks == 0:
@@ -311,12 +321,12 @@ class WorldCore:
         if self.phase == "joining" and kind in ("joined", "left"):
             self.early_events.append(event)
             return []
-        return [Put(self.sim.events_key, event.encode())]
+        return [Put(self.sim.events_key, message=event)]
 
     def sense(self, rid: int, reading: Reading, members: tuple[int, ...]) -> Put:
-        return Put(keys.robot_key(self.fleet, rid, "sense"),
-                   Sense(rid, self.tick, self.world.t, tuple(reading.pose.tolist()),
-                         reading.obstacles, self.clock_kind, members).encode())
+        return Put(self.sense_keys[rid], message=Sense(
+            rid, self.tick, self.world.t, tuple(reading.pose.tolist()), reading.obstacles,
+            self.clock_kind, members))
 
     def stop_robot(self, rid: int) -> None:
         self.world.inputs[self.world.index(rid)] = 0.0

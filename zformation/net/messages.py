@@ -15,7 +15,7 @@ from typing import Any, cast
 
 import msgpack
 
-from zformation.control.geometry import Circle, Obstacle, Segment, obstacle_from_dict
+from zformation.control.geometry import Circle, Obstacle, Polygon, Segment, obstacle_from_dict
 
 VERSION = 1
 MAX_OBSTACLES = 1024
@@ -119,16 +119,34 @@ def read_obstacles(obj: dict) -> tuple[Obstacle, ...]:
     return tuple(decode_obstacle(o) for o in items)
 
 
-# -- fast paths: a message as the project's senders write it (floats where floats go,
-# circles and segments), checked in a few operations and built as the full validation
-# would; None sends anything else through that validation, which says why it is rejected
-# or accepts it all the same.
+# -- fast paths: a message as the project's senders write it (floats where floats go),
+# checked in a few operations and built as the full validation would; None sends anything
+# else through that validation, which says why it is rejected or accepts it all the same.
+# The checks are on the message built (``Sense.plain`` ...): what an in-process receiver
+# may also take as it was made, without its bytes.
 def _finite_floats(values: tuple[Any, ...]) -> bool:
     return set(map(type, values)) == {float} and math.isfinite(sum(values))
 
 
-def _naturals(values: list[Any]) -> bool:
+def _naturals(values: tuple[Any, ...] | list[Any]) -> bool:
     return not values or (set(map(type, values)) == {int} and min(values) >= 0)
+
+
+def _pair(value: Any) -> bool:
+    return type(value) is tuple and len(value) == 2
+
+
+def _plain_obstacle(o: Obstacle) -> bool:
+    """A circle, segment or polygon of finite float coordinates (a positive radius; 3 to
+    MAX_VERTICES vertices)."""
+    if type(o) is Circle:
+        return _pair(o.center) and _finite_floats((*o.center, o.radius)) and o.radius > 0.0
+    if type(o) is Segment:
+        return _pair(o.start) and _pair(o.end) and _finite_floats((*o.start, *o.end))
+    vertices = o.vertices if type(o) is Polygon else None
+    return (type(vertices) is tuple and 3 <= len(vertices) <= MAX_VERTICES
+            and all(map(_pair, vertices))
+            and _finite_floats(tuple(itertools.chain.from_iterable(vertices))))
 
 
 def _plain_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
@@ -138,69 +156,86 @@ def _plain_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
     for d in items:
         kind = d.get("type") if type(d) is dict else None
         if kind == "circle":
-            center, radius = d.get("center"), d.get("radius")
-            if (type(center) is not list or len(center) != 2
-                    or not _finite_floats((*center, radius)) or radius <= 0.0):
+            center = d.get("center")
+            if type(center) is not list or len(center) != 2:
                 return None
-            out.append(Circle((center[0], center[1]), radius))
+            o: Obstacle = Circle((center[0], center[1]), d.get("radius"))
         elif kind == "segment":
             start, end = d.get("start"), d.get("end")
-            if (type(start) is not list or type(end) is not list or len(start) != 2
-                    or len(end) != 2 or not _finite_floats((*start, *end))):
+            if type(start) is not list or type(end) is not list or len(start) != 2 \
+                    or len(end) != 2:
                 return None
-            out.append(Segment((start[0], start[1]), (end[0], end[1])))
+            o = Segment((start[0], start[1]), (end[0], end[1]))
+        elif kind == "polygon":
+            vertices = d.get("vertices")
+            if type(vertices) is not list or not set(map(type, vertices)) <= {list} \
+                    or not set(map(len, vertices)) <= {2}:
+                return None
+            o = Polygon(tuple((v[0], v[1]) for v in vertices))
         else:
             return None
+        if not _plain_obstacle(o):
+            return None
+        out.append(o)
     return tuple(out)
 
 
-def _plain_sense(o: dict) -> Sense | None:
-    rid, tick, t, pose = o.get("id"), o.get("tick"), o.get("t"), o.get("pose")
-    clock, members = o.get("clock"), o.get("members")
-    if (type(rid) is not int or type(tick) is not int or rid < 0 or tick < 0
-            or type(pose) is not list or len(pose) != 3 or not _finite_floats((t, *pose))
-            or clock not in ("lockstep", "realtime") or type(members) is not list
-            or len(members) > MAX_ROBOTS or not _naturals(members)):
+def _sense_fields(s: Sense) -> bool:
+    """A plain sense but for its obstacles."""
+    return (_naturals((s.id, s.tick)) and type(s.pose) is tuple and len(s.pose) == 3
+            and _finite_floats((s.t, *s.pose)) and s.clock in ("lockstep", "realtime")
+            and type(s.members) is tuple and len(s.members) <= MAX_ROBOTS
+            and _naturals(s.members))
+
+
+def _state_fields(s: State) -> bool:
+    """A plain state but for its obstacles."""
+    return (_naturals((s.id, s.tick, s.seq)) and type(s.pose) is tuple and len(s.pose) == 3
+            and type(s.velocity) is tuple and len(s.velocity) == 2
+            and _finite_floats((s.t, s.stamp, *s.pose, *s.velocity)))
+
+
+def _plain_sense(o: Any) -> Sense | None:
+    pose, members = o.get("pose"), o.get("members")
+    if type(pose) is not list or len(pose) != 3 or type(members) is not list \
+            or len(members) > MAX_ROBOTS:
         return None
     obstacles = _plain_obstacles(o.get("obstacles"))
     if obstacles is None:
         return None
-    return Sense(rid, tick, cast(float, t), (pose[0], pose[1], pose[2]), obstacles, clock,
-                 tuple(members))
+    sense = Sense(o.get("id"), o.get("tick"), o.get("t"), (pose[0], pose[1], pose[2]),
+                  obstacles, o.get("clock"), tuple(members))
+    return sense if _sense_fields(sense) else None
 
 
-def _plain_state(o: dict) -> State | None:
+def _plain_state(o: Any) -> State | None:
     pose, velocity = o.get("pose"), o.get("velocity")
-    rid, tick, seq, t, stamp = o.get("id"), o.get("tick"), o.get("seq"), o.get("t"), o.get("stamp")
-    if (type(pose) is not list or len(pose) != 3 or type(velocity) is not list
-            or len(velocity) != 2 or type(rid) is not int or type(tick) is not int
-            or type(seq) is not int or rid < 0 or tick < 0 or seq < 0
-            or not _finite_floats((t, stamp, *pose, *velocity))):
+    if type(pose) is not list or len(pose) != 3 or type(velocity) is not list \
+            or len(velocity) != 2:
         return None
     obstacles = _plain_obstacles(o.get("obstacles"))
     if obstacles is None:
         return None
-    return State(rid, tick, cast(float, t), seq, (pose[0], pose[1], pose[2]), obstacles,
-                 (velocity[0], velocity[1]), cast(float, stamp))
+    state = State(o.get("id"), o.get("tick"), o.get("t"), o.get("seq"),
+                  (pose[0], pose[1], pose[2]), obstacles, (velocity[0], velocity[1]),
+                  o.get("stamp"))
+    return state if _state_fields(state) else None
 
 
-def _plain_truth(o: dict) -> Truth | None:
-    tick, t, ids, poses = o.get("tick"), o.get("t"), o.get("ids"), o.get("poses")
-    if (type(tick) is not int or tick < 0 or type(ids) is not list or type(poses) is not list
-            or len(ids) != len(poses) or len(ids) > MAX_ROBOTS
-            or not set(map(type, ids)) <= {int} or not set(map(type, poses)) <= {list}
-            or not set(map(len, poses)) <= {3}
-            or not _finite_floats((t, *itertools.chain.from_iterable(poses)))):
+def _plain_truth(o: Any) -> Truth | None:
+    ids, poses = o.get("ids"), o.get("poses")
+    if type(ids) is not list or type(poses) is not list or not set(map(type, poses)) <= {list}:
         return None
-    return Truth(tick, cast(float, t), tuple(ids), tuple(map(tuple, poses)))
+    truth = Truth(o.get("tick"), o.get("t"), tuple(ids), tuple(map(tuple, poses)))
+    return truth if truth.plain() else None
 
 
-def _plain_command(o: dict) -> Command | None:
-    rid, tick, t, cmd = o.get("id"), o.get("tick"), o.get("t"), o.get("cmd")
-    if (type(rid) is not int or type(tick) is not int or rid < 0 or tick < 0
-            or type(cmd) is not list or len(cmd) != 2 or not _finite_floats((t, *cmd))):
+def _plain_command(o: Any) -> Command | None:
+    cmd = o.get("cmd")
+    if type(cmd) is not list or len(cmd) != 2:
         return None
-    return Command(rid, tick, cast(float, t), (cmd[0], cmd[1]))
+    command = Command(o.get("id"), o.get("tick"), o.get("t"), (cmd[0], cmd[1]))
+    return command if command.plain() else None
 
 
 @dataclass(frozen=True)
@@ -219,6 +254,12 @@ class Sense:
         return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
                      "pose": list(self.pose), "obstacles": [o.to_dict() for o in self.obstacles],
                      "clock": self.clock, "members": list(self.members)})
+
+    def plain(self) -> bool:
+        """Whether it is as the project's senders write it (``_plain_sense``): then its bytes
+        decode to it again, every field of the same type, and an in-process receiver may
+        take it as it is."""
+        return _sense_fields(self) and all(map(_plain_obstacle, self.obstacles))
 
     @classmethod
     def decode(cls, data: bytes) -> Sense:
@@ -267,6 +308,10 @@ class State:
         body = data[:-len(CRC_TAIL) - 4]
         return body + CRC_TAIL + zlib.crc32(body).to_bytes(4, "big")
 
+    def plain(self) -> bool:
+        """As ``Sense.plain``, for a state."""
+        return _state_fields(self) and all(map(_plain_obstacle, self.obstacles))
+
     @classmethod
     def decode(cls, data: bytes) -> State:
         if data[-len(CRC_TAIL) - 4:-4] != CRC_TAIL:
@@ -296,6 +341,11 @@ class Command:
         return pack({"v": VERSION, "id": self.id, "tick": self.tick, "t": self.t,
                      "cmd": list(self.cmd)})
 
+    def plain(self) -> bool:
+        """As ``Sense.plain``, for a command."""
+        return (_naturals((self.id, self.tick)) and type(self.cmd) is tuple
+                and len(self.cmd) == 2 and _finite_floats((self.t, *self.cmd)))
+
     @classmethod
     def decode(cls, data: bytes) -> Command:
         o = unpack(data)
@@ -318,6 +368,15 @@ class Truth:
     def encode(self) -> bytes:
         return pack({"v": VERSION, "t": self.t, "tick": self.tick, "ids": list(self.ids),
                      "poses": [list(p) for p in self.poses]})
+
+    def plain(self) -> bool:
+        """As ``Sense.plain``, for a truth."""
+        ids, poses = self.ids, self.poses
+        return (_naturals((self.tick,)) and type(ids) is tuple and type(poses) is tuple
+                and len(ids) == len(poses) and len(ids) <= MAX_ROBOTS
+                and set(map(type, ids)) <= {int} and set(map(type, poses)) <= {tuple}
+                and set(map(len, poses)) <= {3}
+                and _finite_floats((self.t, *itertools.chain.from_iterable(poses))))
 
     @classmethod
     def decode(cls, data: bytes) -> Truth:

@@ -23,6 +23,7 @@ from zformation.control.geometry import Obstacle
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
+from zformation.cores.core_kit import Published
 from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
@@ -102,7 +103,7 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     planned = 1  # the world publishes the first plan
     lean = config.log.lean
 
-    def record(key: str, t: float, payload: bytes) -> None:
+    def record(key: str, t: float, item: Published) -> None:
         nonlocal planned
         if key == lead_cmd:
             reference = lead.controller.reference
@@ -110,11 +111,13 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
                 log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
                 planned += 1
         if key.endswith(("/sense", "/cmd")) or (lean and "/state/" in key):
-            return
+            return  # never encoded
         t_ns = seconds_to_ns(t)
-        log.write(key, t_ns, payload)
+        log.write(key, t_ns, item.payload)
         if viewer and "/state/" not in key:  # the viewer draws the truth, not the states
-            write_log(log, viewer.take(key, t_ns, payload))
+            truth = item.message
+            write_log(log, viewer.truth(truth, t_ns) if isinstance(truth, Truth) and truth.plain()
+                      else viewer.take(key, t_ns, item.payload))
 
     MemoryBus(world, robots, clock, record).run()
     return world.sim.monitor.count

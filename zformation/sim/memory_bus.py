@@ -13,6 +13,10 @@ from a router; how deliveries from different senders interleave does not change 
 lockstep run. Time is simulated: the clock reads the world's time (a state's stamp is its
 t, link delays are in simulated seconds as lockstep has them) but for the timers, and a
 message is logged at the time of the core that published it.
+
+A sense, a state or a command goes as the core made it, not as bytes, when it is plain
+(``Sense.plain``: its bytes would decode to it again), so its bytes are made only if the
+log takes it; anything else goes as bytes, through the receiver's decoding.
 """
 
 from __future__ import annotations
@@ -21,16 +25,24 @@ import math
 from collections import deque
 from collections.abc import Callable, Sequence
 
-from zformation.cores.core_kit import Clock
+from zformation.cores.core_kit import Clock, Published
 from zformation.cores.robot_core import Out, RobotCore
 from zformation.cores.world_core import Put, WorldCore
 from zformation.net import keys
 from zformation.net.cells import Cell
-from zformation.net.messages import State
+from zformation.net.messages import Command, MessageError, Sense, State
 
 SENSE, STATE, EVENT = range(3)  # what a robot's inbox holds
-# kind, payload, the state's cell, its sender and the state decoded (once for all)
-Delivery = tuple[int, bytes, Cell | None, int | None, State | None]
+# kind, what was published, the state's cell, its sender and the state as made (if plain)
+Delivery = tuple[int, Published, Cell | None, int | None, State | None]
+
+
+def _decoded(payload: bytes) -> State | None:
+    """The state, or None: each listener decodes it and counts why it is rejected."""
+    try:
+        return State.decode(payload)
+    except MessageError:
+        return None
 
 
 class SimClock(Clock):
@@ -51,7 +63,7 @@ class MemoryBus:
     payload)` takes every message as it is published, `t` its publisher's time [s]."""
 
     def __init__(self, world: WorldCore, robots: Sequence[RobotCore], clock: SimClock,
-                 record: Callable[[str, float, bytes], None]):
+                 record: Callable[[str, float, Published], None]):
         self.world, self.robots, self.clock, self.record = world, robots, clock, record
         fleet = world.fleet
         self.senses = {keys.robot_key(fleet, robot.id, "sense"): robot.id for robot in robots}
@@ -59,9 +71,10 @@ class MemoryBus:
         self.cmd_keys = {robot.id: keys.robot_key(fleet, robot.id, "cmd") for robot in robots}
         self.links_keys = {robot.id: keys.robot_key(fleet, robot.id, "links")
                            for robot in robots}
+        self.state_keys: dict[tuple[int, Cell], str] = {}
         self.listeners: dict[Cell, set[int]] = {}  # cell -> ids subscribed to it
         self.subscribed: dict[int, frozenset[Cell]] = {}
-        self.commands: deque[tuple[str, bytes]] = deque()  # the world's inbox
+        self.commands: deque[tuple[str, Published]] = deque()  # the world's inbox
         self.inboxes: dict[int, deque[Delivery]] = {robot.id: deque() for robot in robots}
 
     def run(self) -> None:
@@ -81,23 +94,31 @@ class MemoryBus:
     def _drain(self) -> None:
         """Each core in turn takes its whole inbox, until every inbox is empty."""
         busy = True
+        world, commands = self.world, self.commands
         while busy:
-            busy = bool(self.commands)
-            while self.commands:
-                self._from_world(self.world.on_command(*self.commands.popleft()))
+            busy = bool(commands)
+            while commands:
+                key, command = commands.popleft()
+                cmd = command.message
+                self._from_world(world.take_command(key, cmd)
+                                 if isinstance(cmd, Command) and cmd.plain()
+                                 else world.on_command(key, command.payload))
             for robot in self.robots:
                 inbox = self.inboxes[robot.id]
                 busy = busy or bool(inbox)
                 while inbox:
-                    kind, payload, cell, sender, state = inbox.popleft()
+                    kind, item, cell, sender, state = inbox.popleft()
                     if kind == STATE:
                         assert cell is not None
-                        outs = robot.on_state(payload, cell, sender, state)
+                        outs = robot.on_state(item.payload, cell, sender, state)
                     elif kind == SENSE:
-                        outs = robot.on_sense(payload)
+                        sense = item.message
+                        outs = (robot.on_reading(sense)
+                                if isinstance(sense, Sense) and sense.plain()
+                                else robot.on_sense(item.payload))
                         self._subscribe(robot)
                     else:
-                        outs = robot.on_event(payload)
+                        outs = robot.on_event(item.payload)
                     if outs:
                         self._from_robot(robot, outs)
 
@@ -105,30 +126,37 @@ class MemoryBus:
         t = self.world.world.t
         self.clock.now = max(self.clock.now, t)
         for put in puts:
-            self.record(put.key, t, put.payload)
+            self.record(put.key, t, put)
             rid = self.senses.get(put.key)
             if rid is not None:
-                self.inboxes[rid].append((SENSE, put.payload, None, None, None))
+                self.inboxes[rid].append((SENSE, put, None, None, None))
             elif put.key == self.events_key:
                 for inbox in self.inboxes.values():
-                    inbox.append((EVENT, put.payload, None, None, None))
+                    inbox.append((EVENT, put, None, None, None))
 
     def _from_robot(self, robot: RobotCore, outs: list[Out]) -> None:
         t = robot.tick.sense.t if robot.tick is not None else 0.0
+        rid = robot.id
         for out in outs:
             if out.leaf == "state":
-                assert out.cell is not None
-                self.record(keys.state_key(self.world.fleet, robot.id, out.cell), t,
-                            out.payload)
-                state = State.decode(out.payload)  # once, for every listener
-                for rid in self.listeners.get(out.cell, ()):
-                    self.inboxes[rid].append((STATE, out.payload, out.cell, robot.id, state))
+                cell = out.cell
+                assert cell is not None
+                key = self.state_keys.get((rid, cell))
+                if key is None:
+                    key = self.state_keys[rid, cell] = keys.state_key(self.world.fleet, rid,
+                                                                      cell)
+                self.record(key, t, out)
+                state = out.message  # one for every listener
+                if not (isinstance(state, State) and state.plain()):
+                    state = _decoded(out.payload)
+                for listener in self.listeners.get(cell, ()):
+                    self.inboxes[listener].append((STATE, out, cell, rid, state))
             elif out.leaf == "cmd":
-                key = self.cmd_keys[robot.id]
-                self.record(key, t, out.payload)
-                self.commands.append((key, out.payload))
+                key = self.cmd_keys[rid]
+                self.record(key, t, out)
+                self.commands.append((key, out))
             else:
-                self.record(self.links_keys[robot.id], t, out.payload)
+                self.record(self.links_keys[rid], t, out)
 
     def _subscribe(self, robot: RobotCore) -> None:
         """Follow the cells `robot` listens to (they move with it, at each sense)."""
