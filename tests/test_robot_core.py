@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from zformation.cores.robot_core import (
     Ask,
     Lockstep,
     Offer,
+    Out,
     RealTime,
     Resend,
     RobotCore,
@@ -315,7 +315,9 @@ def test_a_sense_of_another_clock_does_not_flip_the_policy():
 def tick_of(rid: int, k: int, clock: str = "lockstep", members=(0, 1, 2, 3)) -> Tick:
     """The tick a core would be in at its sense `k`."""
     s = Sense.decode(sense(rid, k, clock, members))
-    return Tick(s, cells.pose_cell(s.pose, OFFSET, SIDE), b"ours", k + 1)
+    cell = cells.pose_cell(s.pose, OFFSET, SIDE)
+    return Tick(s, cell, Out("state", State(rid, k, s.t, k + 1, s.pose, s.obstacles), cell),
+                k + 1)
 
 
 def test_lockstep_offers_its_windows_states_at_their_t_and_asks_once_all_members_are_in():
@@ -347,7 +349,7 @@ def test_lockstep_waits_before_a_resend_twice_as_long_as_its_last_tick_took():
     tick = tick_of(0, 2)
     policy.start(tick)
     assert policy.next_timer(tick, True) == pytest.approx(clock.now + RESEND_MAX)
-    done = replace(tick, cmd=b"sent")
+    done = tick._replace(cmd=Out("cmd", Command(0, 2, tick.sense.t, (0.0, 0.0))))
     assert policy.next_timer(done, True) == math.inf
     clock.now += RESEND_MAX
     assert policy.timer(done, True) is None

@@ -55,8 +55,7 @@ class Out(Published):
         self.leaf, self.message, self.cell, self.cmd = leaf, message, cell, cmd
 
 
-@dataclass(frozen=True)
-class Tick:
+class Tick(NamedTuple):
     """The tick the robot is in: the world's sense, the cell of our offset point there, the
     state we shared (`seq` its number) and the command we sent (None: not yet), each as
     published (its bytes made once)."""
@@ -139,8 +138,9 @@ class Policy(Protocol):
         """`tick` has begun: the states to hand to the links now."""
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> Reject | list[Offer] | None:
-        """A state came (at `at`, monotonic): what goes to the links (None: dropped)."""
+                   at: float | None) -> Reject | list[Offer] | None:
+        """A state came (at `at`, monotonic; None: now): what goes to the links (None:
+        dropped)."""
 
     def ask(self, tick: Tick) -> Ask | None:
         """How to read the links for the tick's command; None: not yet."""
@@ -276,7 +276,7 @@ class RobotCore:
         if policy is None or tick is None:
             self._hold(state, payload, cell)
             return []
-        if self._take(state, payload, cell, self.clock.monotonic(), policy, tick):
+        if self._take(state, payload, cell, None, policy, tick):
             return self._command()
         return []
 
@@ -291,17 +291,18 @@ class RobotCore:
         if len(ticks) > FUTURE_TICKS + 1:
             del self.held[state.id, ticks[0]]
 
-    def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float, policy: Policy,
-              tick: Tick) -> bool:
-        """A state to the policy; True if the tick's command is now due."""
+    def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float | None,
+              policy: Policy, tick: Tick) -> bool:
+        """A state (come at `at`; None: now) to the policy; True if the tick's command is
+        now due."""
         verdict = policy.take_state(state, payload, cell, tick, at)
         if verdict is None:
             return False
         if isinstance(verdict, Reject):
             self._reject(verdict.reason)
             return False
-        if verdict:
-            self._offer(verdict, tick)
+        for offered in verdict:
+            self.receiver.offer(offered.state, offered.payload, offered.at, tick.sense.pose)
         return policy.commands_on_states and tick.cmd is None and policy.ask(tick) is not None
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
@@ -473,7 +474,7 @@ class Lockstep:
                 if cell in self.window]
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> Reject | list[Offer] | None:
+                   at: float | None) -> Reject | list[Offer] | None:
         """One arrival per (robot, tick); a state of the current tick is used if its cell is
         in our window (as in batch), at its t (the links' delays are in simulated time)."""
         current = tick.sense.tick
@@ -567,8 +568,8 @@ class RealTime:
         return []
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> list[Offer]:
-        return [Offer(state, payload, at)]
+                   at: float | None) -> list[Offer]:
+        return [Offer(state, payload, self.clock.monotonic() if at is None else at)]
 
     def ask(self, tick: Tick) -> Ask:
         """What the links delivered by now, each state's age from its sender's stamp."""
