@@ -552,3 +552,26 @@ def test_apply_change_is_partial_and_validated():
         with pytest.raises(ConfigError) as error:
             apply_change(params, change)
         assert error.value.key == key
+
+
+@pytest.mark.parametrize("table", [
+    {"delay": "100ms", "loss": 0.2}, {"loss": 0.5, "range": "3m"}, {"delay": "20ms"},
+    {"delay": "0ms", "loss": 0.01, "jitter": "0ms"}])
+def test_a_fixed_delay_and_random_loss_take_the_short_way_to_the_same_deliveries(table):
+    """The same deliveries, counters and draws as every step of netem's order gives."""
+    short, full = make_link(table, seed=3), make_link(table, seed=3)
+    full._fixed = False
+    assert short._fixed
+    rng = np.random.default_rng(1)
+    for k in range(2000):
+        distance = float(rng.uniform(0.0, 5.0))
+        assert short.offer(b"m%d" % k, k * 0.05, distance) == full.offer(b"m%d" % k, k * 0.05,
+                                                                            distance)
+    assert short.counters() == full.counters()
+    assert short.counters()["dropped"] > 0 or "loss" not in table
+    assert short._delayed_since_reorder == full._delayed_since_reorder
+    assert short._rng.random() == full._rng.random()
+    for table_off in ({"jitter": "1ms"}, {"loss_correlation": 0.25}, {"duplicate": 0.1},
+                      {"corrupt": 0.1}, {"reorder": 0.1, "delay": "1ms"},
+                      {"loss_model": "gemodel", "ge_p": 0.1}):
+        assert not make_link({**table, **table_off})._fixed, table_off

@@ -18,7 +18,6 @@ def test_tally_matches_numpy(n):
         tally.add(float(value))
     assert tally.count == n
     assert tally.mean == pytest.approx(np.mean(x), rel=1e-12)
-    assert tally.std == pytest.approx(np.std(x), rel=1e-9, abs=1e-15)
     assert tally.max == x.max()
     # the percentile is over the most recent AGE_WINDOW values only
     assert tally.p95() == pytest.approx(np.percentile(x[-AGE_WINDOW:], 95), rel=1e-12)

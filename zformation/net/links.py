@@ -115,12 +115,19 @@ def _changed(old: LinkParams, new: LinkParams, keys: tuple[str, ...]) -> bool:
     return any(getattr(old, key) != getattr(new, key) for key in keys)
 
 
+def _fixed(p: LinkParams) -> bool:
+    """Only a fixed delay and uncorrelated random loss: each message one draw at most."""
+    return (p.loss_model == "random" and p.loss_correlation == 0.0 and not (
+        p.duplicate > 0.0 or p.corrupt > 0.0 or p.reorder > 0.0 or p.jitter > 0.0))
+
+
 class Link:
     """One directed link's impairment state machine; `offer` decides each message's fate."""
 
     def __init__(self, params: LinkParams, make_rng: Callable[[], np.random.Generator]):
         self.params = params
         self._perfect = params.is_perfect
+        self._fixed = _fixed(params)
         self._make_rng = make_rng
         self._delay_rnd = _CorrelatedUniform()
         self._loss_rnd = _CorrelatedUniform()
@@ -151,6 +158,7 @@ class Link:
             self._delayed_since_reorder = 0
         self.params = params
         self._perfect = params.is_perfect
+        self._fixed = _fixed(params)
 
     def counters(self) -> dict[str, int]:
         return {
@@ -174,6 +182,12 @@ class Link:
             self.dropped += 1
             self.out_of_range += 1
             return []
+        if self._fixed:  # what the steps below come to, with the same draw
+            if p.loss > 0.0 and self._rng.random() < p.loss:
+                self.dropped += 1
+                return []
+            self._delayed_since_reorder += 1
+            return [(now + max(p.delay, 0.0), payload)]
         copies = 1
         if p.duplicate > 0.0 and (
             self._duplicate_rnd.draw(self._rng, p.duplicate_correlation) < p.duplicate

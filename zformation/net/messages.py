@@ -120,15 +120,15 @@ def read_obstacles(obj: dict) -> tuple[Obstacle, ...]:
 
 
 # -- fast paths: a message as the project's senders write it (floats where floats go),
-# checked in a few operations and built as the full validation would; None sends anything
-# else through that validation, which says why it is rejected or accepts it all the same.
-# The checks are on the message built (``Sense.plain`` ...): what an in-process receiver
-# may also take as it was made, without its bytes.
+# built as the full validation would from what has the right shape, then checked in a few
+# operations (``Sense.plain`` ...: what an in-process receiver may also take as it was
+# made, without its bytes); None sends anything else through that validation, which says
+# why it is rejected or accepts it all the same.
 def _finite_floats(values: tuple[Any, ...]) -> bool:
     return set(map(type, values)) == {float} and math.isfinite(sum(values))
 
 
-def _naturals(values: tuple[Any, ...] | list[Any]) -> bool:
+def _naturals(values: tuple[Any, ...]) -> bool:
     return not values or (set(map(type, values)) == {int} and min(values) >= 0)
 
 
@@ -140,7 +140,9 @@ def _plain_obstacle(o: Obstacle) -> bool:
     """A circle, segment or polygon of finite float coordinates (a positive radius; 3 to
     MAX_VERTICES vertices)."""
     if type(o) is Circle:
-        return _pair(o.center) and _finite_floats((*o.center, o.radius)) and o.radius > 0.0
+        center = o.center
+        return (type(center) is tuple and len(center) == 2
+                and _finite_floats((*center, o.radius)) and o.radius > 0.0)
     if type(o) is Segment:
         return _pair(o.start) and _pair(o.end) and _finite_floats((*o.start, *o.end))
     vertices = o.vertices if type(o) is Polygon else None
@@ -149,7 +151,7 @@ def _plain_obstacle(o: Obstacle) -> bool:
             and _finite_floats(tuple(itertools.chain.from_iterable(vertices))))
 
 
-def _plain_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
+def _shaped_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
     if type(items) is not list or len(items) > MAX_OBSTACLES:
         return None
     out: list[Obstacle] = []
@@ -174,25 +176,8 @@ def _plain_obstacles(items: Any) -> tuple[Obstacle, ...] | None:
             o = Polygon(tuple((v[0], v[1]) for v in vertices))
         else:
             return None
-        if not _plain_obstacle(o):
-            return None
         out.append(o)
     return tuple(out)
-
-
-def _sense_fields(s: Sense) -> bool:
-    """A plain sense but for its obstacles."""
-    return (_naturals((s.id, s.tick)) and type(s.pose) is tuple and len(s.pose) == 3
-            and _finite_floats((s.t, *s.pose)) and s.clock in ("lockstep", "realtime")
-            and type(s.members) is tuple and len(s.members) <= MAX_ROBOTS
-            and _naturals(s.members))
-
-
-def _state_fields(s: State) -> bool:
-    """A plain state but for its obstacles."""
-    return (_naturals((s.id, s.tick, s.seq)) and type(s.pose) is tuple and len(s.pose) == 3
-            and type(s.velocity) is tuple and len(s.velocity) == 2
-            and _finite_floats((s.t, s.stamp, *s.pose, *s.velocity)))
 
 
 def _plain_sense(o: Any) -> Sense | None:
@@ -200,12 +185,12 @@ def _plain_sense(o: Any) -> Sense | None:
     if type(pose) is not list or len(pose) != 3 or type(members) is not list \
             or len(members) > MAX_ROBOTS:
         return None
-    obstacles = _plain_obstacles(o.get("obstacles"))
+    obstacles = _shaped_obstacles(o.get("obstacles"))
     if obstacles is None:
         return None
     sense = Sense(o.get("id"), o.get("tick"), o.get("t"), (pose[0], pose[1], pose[2]),
                   obstacles, o.get("clock"), tuple(members))
-    return sense if _sense_fields(sense) else None
+    return sense if sense.plain() else None
 
 
 def _plain_state(o: Any) -> State | None:
@@ -213,13 +198,13 @@ def _plain_state(o: Any) -> State | None:
     if type(pose) is not list or len(pose) != 3 or type(velocity) is not list \
             or len(velocity) != 2:
         return None
-    obstacles = _plain_obstacles(o.get("obstacles"))
+    obstacles = _shaped_obstacles(o.get("obstacles"))
     if obstacles is None:
         return None
     state = State(o.get("id"), o.get("tick"), o.get("t"), o.get("seq"),
                   (pose[0], pose[1], pose[2]), obstacles, (velocity[0], velocity[1]),
                   o.get("stamp"))
-    return state if _state_fields(state) else None
+    return state if state.plain() else None
 
 
 def _plain_truth(o: Any) -> Truth | None:
@@ -259,7 +244,12 @@ class Sense:
         """Whether it is as the project's senders write it (``_plain_sense``): then its bytes
         decode to it again, every field of the same type, and an in-process receiver may
         take it as it is."""
-        return _sense_fields(self) and all(map(_plain_obstacle, self.obstacles))
+        pose, members = self.pose, self.members
+        return (type(self.id) is int and self.id >= 0 and type(self.tick) is int
+                and self.tick >= 0 and type(pose) is tuple and len(pose) == 3
+                and _finite_floats((self.t, *pose)) and self.clock in ("lockstep", "realtime")
+                and type(members) is tuple and len(members) <= MAX_ROBOTS
+                and _naturals(members) and all(map(_plain_obstacle, self.obstacles)))
 
     @classmethod
     def decode(cls, data: bytes) -> Sense:
@@ -310,7 +300,13 @@ class State:
 
     def plain(self) -> bool:
         """As ``Sense.plain``, for a state."""
-        return _state_fields(self) and all(map(_plain_obstacle, self.obstacles))
+        pose, velocity = self.pose, self.velocity
+        return (type(self.id) is int and self.id >= 0 and type(self.tick) is int
+                and self.tick >= 0 and type(self.seq) is int and self.seq >= 0
+                and type(pose) is tuple and len(pose) == 3 and type(velocity) is tuple
+                and len(velocity) == 2
+                and _finite_floats((self.t, self.stamp, *pose, *velocity))
+                and all(map(_plain_obstacle, self.obstacles)))
 
     @classmethod
     def decode(cls, data: bytes) -> State:
@@ -343,8 +339,9 @@ class Command:
 
     def plain(self) -> bool:
         """As ``Sense.plain``, for a command."""
-        return (_naturals((self.id, self.tick)) and type(self.cmd) is tuple
-                and len(self.cmd) == 2 and _finite_floats((self.t, *self.cmd)))
+        return (type(self.id) is int and self.id >= 0 and type(self.tick) is int
+                and self.tick >= 0 and type(self.cmd) is tuple and len(self.cmd) == 2
+                and _finite_floats((self.t, *self.cmd)))
 
     @classmethod
     def decode(cls, data: bytes) -> Command:
@@ -372,8 +369,8 @@ class Truth:
     def plain(self) -> bool:
         """As ``Sense.plain``, for a truth."""
         ids, poses = self.ids, self.poses
-        return (_naturals((self.tick,)) and type(ids) is tuple and type(poses) is tuple
-                and len(ids) == len(poses) and len(ids) <= MAX_ROBOTS
+        return (type(self.tick) is int and self.tick >= 0 and type(ids) is tuple
+                and type(poses) is tuple and len(ids) == len(poses) and len(ids) <= MAX_ROBOTS
                 and set(map(type, ids)) <= {int} and set(map(type, poses)) <= {tuple}
                 and set(map(len, poses)) <= {3}
                 and _finite_floats((self.t, *itertools.chain.from_iterable(poses))))

@@ -53,16 +53,17 @@ class Moments:
         return math.sqrt(self._m2 / self.count) if self.count else 0.0
 
 
-class Tally(Moments):
-    """``Moments``, the max, and the last AGE_WINDOW values for a percentile."""
+class Tally:
+    """Running count and mean (as ``Moments`` has them), the max, and the last AGE_WINDOW
+    values for a percentile: what a report says of the ages of the states used."""
 
     def __init__(self) -> None:
-        super().__init__()
-        self.max = -math.inf
+        self.count, self.mean, self.max = 0, 0.0, -math.inf
         self.recent: deque[float] = deque(maxlen=AGE_WINDOW)
 
     def add(self, x: float) -> None:
-        Moments.add(self, x)
+        self.count += 1
+        self.mean += (x - self.mean) / self.count
         if x > self.max:
             self.max = x
         self.recent.append(x)
