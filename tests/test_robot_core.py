@@ -10,8 +10,9 @@ from fleet import FIG5, FakeClock
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zformation.agent.robot import NeighbourView, RobotController
+from zformation.agent.robot import NeighbourView, PushCache, RobotController
 from zformation.config import load_config
+from zformation.control.unicycle import offset_point
 from zformation.cores.robot_core import (
     RESEND_AFTER,
     RESEND_MAX,
@@ -425,3 +426,28 @@ def test_realtime_delays_a_state_held_before_the_first_sense_from_when_it_came()
     clock.now += 0.03
     core.on_sense(sense(0, 1, "realtime"))
     assert sorted(core.receiver.latest) == [1]
+
+
+def test_robots_sharing_a_push_cache_command_as_with_their_own():
+    """A batch's robots share the obstacle pushes of the states they hear: the same
+    commands, bit for bit, as each computing every push itself."""
+    config = load_config(FIG5)
+    shared = PushCache(config)
+    alone = {rid: RobotController(rid, config) for rid in config.ids}
+    together = {rid: RobotController(rid, config, shared) for rid in config.ids}
+    rng = np.random.default_rng(5)
+    obstacles = config.obstacles  # one circle at (3.8, -1.8), d′ = 1.5 m: poses around it
+    pushed = 0
+    for k in range(40):
+        poses = {rid: (float(x), float(y), float(th)) for rid, (x, y, th) in zip(
+            config.ids, rng.uniform([1.0, -4.5, -3.0], [6.5, 1.0, 3.0], (len(config.ids), 3)),
+            strict=True)}
+        for rid in config.ids:
+            views = [NeighbourView(j, poses[j], obstacles, (0.1, 0.0), 0.05)
+                     for j in config.ids if j != rid]
+            np.testing.assert_array_equal(
+                together[rid].step(poses[rid], obstacles, views, k * 0.05),
+                alone[rid].step(poses[rid], obstacles, views, k * 0.05))
+        p = offset_point(np.array(list(poses.values())), config.control.offset)
+        pushed += int(np.any(shared.push(p, obstacles) != 0.0))
+    assert pushed > 20

@@ -30,25 +30,41 @@ class NeighbourView(NamedTuple):
 
 
 BEYOND_MARGIN = 1e-6  # m: obstacles at least d′ + this away are surely outside N_i^β
+PUSHES_KEPT = 4096  # points whose r is remembered (then forgotten at once)
 
 
 class PushCache:
-    """r for (pose, obstacles): obstacle sets are built once per distinct obstacle list."""
+    """r for (point, obstacles): obstacle sets are built once per distinct obstacle list,
+    and r is remembered per point and list, so that robots sharing a cache (those of a
+    batch) compute the push of a state they all hear once."""
 
     def __init__(self, config: Config):
         self._params = config.control.law_params()
         self._offset = config.control.offset
         self._sets: dict[tuple[Obstacle, ...], ObstacleSet] = {}
+        self._known: dict[tuple[float, float, tuple[Obstacle, ...]], list[float]] = {}
 
     def push_each(self, p: np.ndarray, obstacles: list[tuple[Obstacle, ...]]) -> np.ndarray:
-        """r_m for each point p_m (M, 2) and its own obstacle list, one call per distinct list."""
+        """r_m for each point p_m (M, 2) and its own obstacle list, one call per distinct list
+        of the points not known yet (each row of r depends on its point alone)."""
         out = np.zeros_like(p)
         groups: dict[tuple[Obstacle, ...], list[int]] = {}
+        known = self._known
+        points = p.tolist()
         for m, obs in enumerate(obstacles):
             if obs:
-                groups.setdefault(obs, []).append(m)
+                r = known.get((*points[m], obs))
+                if r is None:
+                    groups.setdefault(obs, []).append(m)
+                else:
+                    out[m] = r
+        if len(known) > PUSHES_KEPT:
+            known.clear()
         for obs, rows in groups.items():
-            out[rows] = self.push(p[rows], obs)
+            pushes = self.push(p[rows], obs)
+            out[rows] = pushes
+            for m, r in zip(rows, pushes.tolist(), strict=True):
+                known[(*points[m], obs)] = r
         return out
 
     def push(self, p: np.ndarray, obstacles: tuple[Obstacle, ...]) -> np.ndarray:
@@ -69,14 +85,15 @@ class PushCache:
 class RobotController:
     """Robot `robot_id`'s control state and step, from its own sense and neighbours' states."""
 
-    def __init__(self, robot_id: int, config: Config):
+    def __init__(self, robot_id: int, config: Config, pushes: PushCache | None = None):
+        """`pushes`: a cache to share with other robots (the batch's), else its own."""
         self.id = robot_id
         self.config = config
         self.params = config.control.law_params()
         self.dt = 1.0 / config.control.rate
         self.integral = np.zeros(2)
         self.velocity = np.zeros(2)  # u_i last commanded, shared for delay compensation
-        self._pushes = PushCache(config)
+        self._pushes = pushes or PushCache(config)
         self.reference = Reference(config) if config.planner.kind == "path" else None
         sigma_d = config.desired_sigma_distances()
         row = config.ids.index(robot_id)

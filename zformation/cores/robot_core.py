@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
-from zformation.agent.robot import RobotController
+from zformation.agent.robot import PushCache, RobotController
 from zformation.config import Config
 from zformation.cores.core_kit import Clock, Published, Rejections
 from zformation.errors import ConfigError
@@ -157,10 +157,14 @@ class RobotCore:
 
     def __init__(self, config: Config, robot_id: int, clock: Clock | None = None,
                  log: Callable[[str], None] = lambda line: None,
-                 emit: Callable[..., None] = lambda event, **fields: None):
-        """`log`: a line for people; `emit(event, **fields)`: the same as a status event."""
+                 emit: Callable[..., None] = lambda event, **fields: None,
+                 pushes: PushCache | None = None):
+        """`log`: a line for people; `emit(event, **fields)`: the same as a status event;
+        `pushes`: the obstacle pushes' cache its controllers share with other robots' (a
+        batch's), else their own."""
         self.config, self.id, self.clock, self.log = config, robot_id, clock or Clock(), log
         self.emit = emit
+        self.pushes = pushes or PushCache(config)
         self.offset = config.control.offset
         self.side = config.runtime.cell_side(config.control.interaction_range)
         # ticks between two /links reports: once a second of simulated time
@@ -174,7 +178,7 @@ class RobotCore:
 
     def reset(self) -> None:
         """A fresh controller and links: at start and when a world (re)appears."""
-        self.controller = RobotController(self.id, self.config)
+        self.controller = RobotController(self.id, self.config, self.pushes)
         self.receiver = Receiver(self.config, self.id)
         self.policy: Policy | None = None  # chosen by the first sense's clock
         self.tick: Tick | None = None

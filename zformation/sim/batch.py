@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from zformation.agent.planner import Reference, fleet_view
+from zformation.agent.robot import PushCache
 from zformation.config import Config
 from zformation.control.geometry import Obstacle
 from zformation.control.laws import control_update, obstacle_push
@@ -96,7 +97,8 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     and every plan and replan of the first robot (each robot plans alike)."""
     clock = SimClock()
     world = WorldCore(config, "lockstep", clock)
-    robots = [RobotCore(config, rid, clock) for rid in config.ids]
+    pushes = PushCache(config)  # a state's obstacle push, once for all who hear it
+    robots = [RobotCore(config, rid, clock, pushes=pushes) for rid in config.ids]
     lead = robots[0]
     lead_cmd = keys.robot_key(config.scenario.name, lead.id, "cmd")
     plan_key = keys.world_key(config.scenario.name, "plan")
