@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,14 +10,16 @@ from fleet import FIG5, FakeClock
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from zformation.agent.robot import NeighbourView, RobotController
+from zformation.agent.robot import NeighbourView, PushCache, RobotController
 from zformation.config import load_config
+from zformation.control.unicycle import offset_point
 from zformation.cores.robot_core import (
     RESEND_AFTER,
     RESEND_MAX,
     Ask,
     Lockstep,
     Offer,
+    Out,
     RealTime,
     Resend,
     RobotCore,
@@ -315,7 +316,9 @@ def test_a_sense_of_another_clock_does_not_flip_the_policy():
 def tick_of(rid: int, k: int, clock: str = "lockstep", members=(0, 1, 2, 3)) -> Tick:
     """The tick a core would be in at its sense `k`."""
     s = Sense.decode(sense(rid, k, clock, members))
-    return Tick(s, cells.pose_cell(s.pose, OFFSET, SIDE), b"ours", k + 1)
+    cell = cells.pose_cell(s.pose, OFFSET, SIDE)
+    return Tick(s, cell, Out("state", State(rid, k, s.t, k + 1, s.pose, s.obstacles), cell),
+                k + 1)
 
 
 def test_lockstep_offers_its_windows_states_at_their_t_and_asks_once_all_members_are_in():
@@ -347,7 +350,7 @@ def test_lockstep_waits_before_a_resend_twice_as_long_as_its_last_tick_took():
     tick = tick_of(0, 2)
     policy.start(tick)
     assert policy.next_timer(tick, True) == pytest.approx(clock.now + RESEND_MAX)
-    done = replace(tick, cmd=b"sent")
+    done = tick._replace(cmd=Out("cmd", Command(0, 2, tick.sense.t, (0.0, 0.0))))
     assert policy.next_timer(done, True) == math.inf
     clock.now += RESEND_MAX
     assert policy.timer(done, True) is None
@@ -423,3 +426,28 @@ def test_realtime_delays_a_state_held_before_the_first_sense_from_when_it_came()
     clock.now += 0.03
     core.on_sense(sense(0, 1, "realtime"))
     assert sorted(core.receiver.latest) == [1]
+
+
+def test_robots_sharing_a_push_cache_command_as_with_their_own():
+    """A batch's robots share the obstacle pushes of the states they hear: the same
+    commands, bit for bit, as each computing every push itself."""
+    config = load_config(FIG5)
+    shared = PushCache(config)
+    alone = {rid: RobotController(rid, config) for rid in config.ids}
+    together = {rid: RobotController(rid, config, shared) for rid in config.ids}
+    rng = np.random.default_rng(5)
+    obstacles = config.obstacles  # one circle at (3.8, -1.8), d′ = 1.5 m: poses around it
+    pushed = 0
+    for k in range(40):
+        poses = {rid: (float(x), float(y), float(th)) for rid, (x, y, th) in zip(
+            config.ids, rng.uniform([1.0, -4.5, -3.0], [6.5, 1.0, 3.0], (len(config.ids), 3)),
+            strict=True)}
+        for rid in config.ids:
+            views = [NeighbourView(j, poses[j], obstacles, (0.1, 0.0), 0.05)
+                     for j in config.ids if j != rid]
+            np.testing.assert_array_equal(
+                together[rid].step(poses[rid], obstacles, views, k * 0.05),
+                alone[rid].step(poses[rid], obstacles, views, k * 0.05))
+        p = offset_point(np.array(list(poses.values())), config.control.offset)
+        pushed += int(np.any(shared.push(p, obstacles) != 0.0))
+    assert pushed > 20

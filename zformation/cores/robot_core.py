@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import ClassVar, Literal, NamedTuple, Protocol, TypeVar
 
-from zformation.agent.robot import RobotController
+from zformation.agent.robot import PushCache, RobotController
 from zformation.config import Config
-from zformation.cores.core_kit import Clock, Rejections
+from zformation.cores.core_kit import Clock, Published, Rejections
 from zformation.errors import ConfigError
 from zformation.net import cells
 from zformation.net.messages import Command, Event, Impair, LinkReport, MessageError, Sense, State
@@ -43,26 +43,28 @@ def _pose_cell(pose: tuple[float, ...], offset: float, side: float) -> cells.Cel
     return cells.pose_cell(pose, offset, side)
 
 
-class Out(NamedTuple):
-    """Something to publish: leaf in "state", "cmd", "links" (the state in `cell`; a
-    command also as its (v, ω), for a body that speaks another format)."""
+class Out(Published):
+    """Something to publish: leaf in "state", "cmd", "links", its `message` (the bytes made
+    on first use); the state in `cell`, a command also as its (v, ω), for a body that
+    speaks another format."""
 
-    leaf: str
-    payload: bytes
-    cell: cells.Cell | None = None
-    cmd: tuple[float, float] | None = None
+    __slots__ = ("leaf", "cell", "cmd")
+
+    def __init__(self, leaf: str, message: State | Command | LinkReport,
+                 cell: cells.Cell | None = None, cmd: tuple[float, float] | None = None):
+        self.leaf, self.message, self.cell, self.cmd = leaf, message, cell, cmd
 
 
-@dataclass(frozen=True)
-class Tick:
+class Tick(NamedTuple):
     """The tick the robot is in: the world's sense, the cell of our offset point there, the
-    state we shared (`seq` its number) and the command we sent (None: not yet)."""
+    state we shared (`seq` its number) and the command we sent (None: not yet), each as
+    published (its bytes made once)."""
 
     sense: Sense
     cell: cells.Cell
-    state: bytes
+    state: Out
     seq: int
-    cmd: bytes | None = None
+    cmd: Out | None = None
 
 
 @dataclass
@@ -136,8 +138,9 @@ class Policy(Protocol):
         """`tick` has begun: the states to hand to the links now."""
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> Reject | list[Offer] | None:
-        """A state came (at `at`, monotonic): what goes to the links (None: dropped)."""
+                   at: float | None) -> Reject | list[Offer] | None:
+        """A state came (at `at`, monotonic; None: now): what goes to the links (None:
+        dropped)."""
 
     def ask(self, tick: Tick) -> Ask | None:
         """How to read the links for the tick's command; None: not yet."""
@@ -154,10 +157,14 @@ class RobotCore:
 
     def __init__(self, config: Config, robot_id: int, clock: Clock | None = None,
                  log: Callable[[str], None] = lambda line: None,
-                 emit: Callable[..., None] = lambda event, **fields: None):
-        """`log`: a line for people; `emit(event, **fields)`: the same as a status event."""
+                 emit: Callable[..., None] = lambda event, **fields: None,
+                 pushes: PushCache | None = None):
+        """`log`: a line for people; `emit(event, **fields)`: the same as a status event;
+        `pushes`: the obstacle pushes' cache its controllers share with other robots' (a
+        batch's), else their own."""
         self.config, self.id, self.clock, self.log = config, robot_id, clock or Clock(), log
         self.emit = emit
+        self.pushes = pushes or PushCache(config)
         self.offset = config.control.offset
         self.side = config.runtime.cell_side(config.control.interaction_range)
         # ticks between two /links reports: once a second of simulated time
@@ -171,7 +178,7 @@ class RobotCore:
 
     def reset(self) -> None:
         """A fresh controller and links: at start and when a world (re)appears."""
-        self.controller = RobotController(self.id, self.config)
+        self.controller = RobotController(self.id, self.config, self.pushes)
         self.receiver = Receiver(self.config, self.id)
         self.policy: Policy | None = None  # chosen by the first sense's clock
         self.tick: Tick | None = None
@@ -231,16 +238,15 @@ class RobotCore:
         tick = self.tick
         if verdict == "tick" or tick is None:
             return self._new_tick(sense, policy)
-        again = [Out("state", tick.state, tick.cell)]
-        return again + ([Out("cmd", tick.cmd)] if tick.cmd is not None else self._command())
+        return [tick.state] + ([tick.cmd] if tick.cmd is not None else self._command())
 
     def _new_tick(self, sense: Sense, policy: Policy) -> list[Out]:
         seq = 1 if self.tick is None else self.tick.seq + 1
         velocity = (float(self.controller.velocity[0]), float(self.controller.velocity[1]))
-        own = State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles, velocity,
-                    self.clock.wall()).encode()
-        tick = self.tick = Tick(sense, _pose_cell(tuple(sense.pose), self.offset, self.side),
-                                own, seq)
+        cell = _pose_cell(tuple(sense.pose), self.offset, self.side)
+        own = Out("state", State(self.id, sense.tick, sense.t, seq, sense.pose, sense.obstacles,
+                                 velocity, self.clock.wall()), cell)
+        tick = self.tick = Tick(sense, cell, own, seq)
         self.cells = self._subscription(sense.pose)
         heard = self.heard = policy.heard(tick)
         self._offer(policy.start(tick), tick)
@@ -248,7 +254,7 @@ class RobotCore:
         for state, payload, cell, at in held.values():
             if heard is None or cell in heard:
                 self._take(state, payload, cell, at, policy, tick)
-        return [Out("state", own, tick.cell)] + self._command()
+        return [own] + self._command()
 
     def on_state(self, payload: bytes, cell: cells.Cell, sender: int | None = None,
                  state: State | None = None) -> list[Out]:
@@ -274,7 +280,7 @@ class RobotCore:
         if policy is None or tick is None:
             self._hold(state, payload, cell)
             return []
-        if self._take(state, payload, cell, self.clock.monotonic(), policy, tick):
+        if self._take(state, payload, cell, None, policy, tick):
             return self._command()
         return []
 
@@ -289,17 +295,18 @@ class RobotCore:
         if len(ticks) > FUTURE_TICKS + 1:
             del self.held[state.id, ticks[0]]
 
-    def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float, policy: Policy,
-              tick: Tick) -> bool:
-        """A state to the policy; True if the tick's command is now due."""
+    def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float | None,
+              policy: Policy, tick: Tick) -> bool:
+        """A state (come at `at`; None: now) to the policy; True if the tick's command is
+        now due."""
         verdict = policy.take_state(state, payload, cell, tick, at)
         if verdict is None:
             return False
         if isinstance(verdict, Reject):
             self._reject(verdict.reason)
             return False
-        if verdict:
-            self._offer(verdict, tick)
+        for offered in verdict:
+            self.receiver.offer(offered.state, offered.payload, offered.at, tick.sense.pose)
         return policy.commands_on_states and tick.cmd is None and policy.ask(tick) is not None
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
@@ -362,7 +369,7 @@ class RobotCore:
             return []
         decision = policy.timer(tick, self.world_alive)
         if isinstance(decision, Resend):
-            return [Out("state", tick.state, tick.cell)]
+            return [tick.state]
         if isinstance(decision, Silence):
             self.log(f"no sense from the world for {decision.timeout:g} s" if decision.silent
                      else "senses from the world again")
@@ -392,9 +399,9 @@ class RobotCore:
         views = receiver.views(ask.now, ask.members, ages)
         cmd = self.controller.step(sense.pose, sense.obstacles, views, sense.t)
         v_omega = (float(cmd[0]), float(cmd[1]))
-        payload = Command(self.id, sense.tick, sense.t, v_omega).encode()
-        self.tick = Tick(sense, tick.cell, tick.state, tick.seq, payload)
-        out = [Out("cmd", payload, cmd=v_omega)]
+        command = Out("cmd", Command(self.id, sense.tick, sense.t, v_omega), cmd=v_omega)
+        self.tick = Tick(sense, tick.cell, tick.state, tick.seq, command)
+        out = [command]
         if report_due(sense.tick, self.id, self.report_every):
             out.append(self.link_report())
         return out
@@ -404,7 +411,7 @@ class RobotCore:
         counts.reported = counts.rejected.total
         t = self.tick.sense.t if self.tick is not None else 0.0
         return Out("links", LinkReport(self.id, t, self.receiver.diagnostics(),
-                                       counts.rejected.to_dict(), counts.delivered).encode())
+                                       counts.rejected.to_dict(), counts.delivered))
 
 
 class Lockstep:
@@ -471,7 +478,7 @@ class Lockstep:
                 if cell in self.window]
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> Reject | list[Offer] | None:
+                   at: float | None) -> Reject | list[Offer] | None:
         """One arrival per (robot, tick); a state of the current tick is used if its cell is
         in our window (as in batch), at its t (the links' delays are in simulated time)."""
         current = tick.sense.tick
@@ -565,8 +572,8 @@ class RealTime:
         return []
 
     def take_state(self, state: State, payload: bytes, cell: cells.Cell, tick: Tick,
-                   at: float) -> list[Offer]:
-        return [Offer(state, payload, at)]
+                   at: float | None) -> list[Offer]:
+        return [Offer(state, payload, self.clock.monotonic() if at is None else at)]
 
     def ask(self, tick: Tick) -> Ask:
         """What the links delivered by now, each state's age from its sender's stamp."""

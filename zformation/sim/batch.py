@@ -18,11 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from zformation.agent.planner import Reference, fleet_view
+from zformation.agent.robot import PushCache
 from zformation.config import Config
 from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
+from zformation.cores.core_kit import Published
 from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
@@ -111,14 +113,15 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     and every plan and replan of the first robot (each robot plans alike)."""
     clock = SimClock()
     world = WorldCore(config, "lockstep", clock)
-    robots = [RobotCore(config, rid, clock) for rid in config.ids]
+    pushes = PushCache(config)  # a state's obstacle push, once for all who hear it
+    robots = [RobotCore(config, rid, clock, pushes=pushes) for rid in config.ids]
     lead = robots[0]
     lead_cmd = keys.robot_key(config.scenario.name, lead.id, "cmd")
     plan_key = keys.world_key(config.scenario.name, "plan")
     planned = 1  # the world publishes the first plan
     lean = config.log.lean
 
-    def record(key: str, t: float, payload: bytes) -> None:
+    def record(key: str, t: float, item: Published) -> None:
         nonlocal planned
         if key == lead_cmd:
             reference = lead.controller.reference
@@ -126,11 +129,13 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
                 log.write(plan_key, seconds_to_ns(plan.t), PlanMessage.of(plan).encode())
                 planned += 1
         if key.endswith(("/sense", "/cmd")) or (lean and "/state/" in key):
-            return
+            return  # never encoded
         t_ns = seconds_to_ns(t)
-        log.write(key, t_ns, payload)
+        log.write(key, t_ns, item.payload)
         if viewer and "/state/" not in key:  # the viewer draws the truth, not the states
-            write_log(log, viewer.take(key, t_ns, payload))
+            truth = item.message
+            write_log(log, viewer.truth(truth, t_ns) if isinstance(truth, Truth) and truth.plain()
+                      else viewer.take(key, t_ns, item.payload))
 
     MemoryBus(world, robots, clock, record).run()
     return world.sim.monitor.count
