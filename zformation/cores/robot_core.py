@@ -305,8 +305,7 @@ class RobotCore:
         if isinstance(verdict, Reject):
             self._reject(verdict.reason)
             return False
-        for offered in verdict:
-            self.receiver.offer(offered.state, offered.payload, offered.at, tick.sense.pose)
+        self._offer(verdict, tick)
         return policy.commands_on_states and tick.cmd is None and policy.ask(tick) is not None
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
