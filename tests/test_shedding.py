@@ -101,6 +101,12 @@ class Listener:
         self.session.close()
 
 
+def sure(session: zenoh.Session, key: str, payload: bytes, **options) -> None:
+    """Put that waits for room rather than being dropped behind a 60 KiB message (a put's
+    default congestion control is DROP, which the router keeps for what it forwards)."""
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK, **options)
+
+
 def client(port: int) -> zenoh.Config:
     config = zenoh.Config()
     config.insert_json5("mode", '"client"')
@@ -127,11 +133,11 @@ def test_the_router_drops_what_is_larger_than_its_topic_allows(router):
         limit = size_limits(CONFIG)["state"]
         time.sleep(0.5)  # the listener's subscription reaches the router
         for size in (60 * 1024, limit + 1, limit, 100):
-            flooder.put(state, b"x" * size)
+            sure(flooder, state, b"x" * size)
             time.sleep(0.05)  # apart: the rate cap is not what is tested here
-        flooder.put(f"zf/{FLEET}/robot/1/garbage", b"x" * 60 * 1024)  # no topic's key
-        flooder.put("0/robot1/cmd_vel", b"x" * 60 * 1024)  # not the fleet's: ROS 2's own
-        flooder.put(f"zf/{FLEET}/world/events", b"marker")
+        sure(flooder, f"zf/{FLEET}/robot/1/garbage", b"x" * 60 * 1024)  # no topic's key
+        sure(flooder, "0/robot1/cmd_vel", b"x" * 60 * 1024)  # not the fleet's: ROS 2's own
+        sure(flooder, f"zf/{FLEET}/world/events", b"marker")
         listener.wait_for(f"zf/{FLEET}/world/events")
         listener.wait_for("0/robot1/cmd_vel")
     assert [n for n, _ in listener.of(state)] == [limit, 100]
@@ -149,7 +155,7 @@ def test_the_router_passes_a_burst_of_legitimate_messages_whole(router):
         pub = node.declare_publisher(truth, congestion_control=zenoh.CongestionControl.BLOCK)
         for _ in range(500):
             pub.put(b"t" * 200)
-        node.put(f"zf/{FLEET}/world/events", b"marker")
+        sure(node, f"zf/{FLEET}/world/events", b"marker")
         listener.wait_for(f"zf/{FLEET}/world/events")
         pub.undeclare()
     assert len(listener.of(truth)) == 500
@@ -161,8 +167,8 @@ def test_the_router_puts_every_client_at_the_fleets_priority(router):
     with zenoh.open(client(router)) as other:
         time.sleep(0.5)
         for leaf in ("robot/0/cmd", "robot/0/sense", "world/truth", "robot/0/links"):
-            other.put(f"zf/{FLEET}/{leaf}", b"p", priority=zenoh.Priority.REAL_TIME)
-        other.put(f"zf/{FLEET}/world/events", b"marker")
+            sure(other, f"zf/{FLEET}/{leaf}", b"p", priority=zenoh.Priority.REAL_TIME)
+        sure(other, f"zf/{FLEET}/world/events", b"marker")
         listener.wait_for(f"zf/{FLEET}/world/events")
     for leaf in ("robot/0/cmd", "robot/0/sense", "world/truth", "robot/0/links"):
         assert [p for _, p in listener.of(f"zf/{FLEET}/{leaf}")] == [zenoh.Priority.DATA]
