@@ -1,6 +1,8 @@
 """Floods (issue 20): a 4-robot run of paper_fig5 in the routed star while one
 client floods every fleet key it can reach (bench/flooder.py), with and without the
-router's shedding (zformation/net/shedding.py), beside the same run without a flood.
+router's shedding (zformation/net/shedding.py), and through a router that admits only the
+fleet's members on its keys (a fleet secret the flooder does not hold, as launch's router
+does: zformation/net/members.py), beside the same run without a flood.
 With `--robots N`, the fleet is instead bench_runtime's grid of N robots (the soak's,
 bench/bench_soak.py).
 
@@ -41,6 +43,7 @@ from machine import machine_facts  # noqa: E402
 
 from zformation.config import load_config  # noqa: E402
 from zformation.net import keys  # noqa: E402
+from zformation.net.members import SECRET_ENV  # noqa: E402
 from zformation.net.messages import Command, Event, MessageError, Sense, State, Truth  # noqa: E402
 from zformation.runlog import read_raw, read_run_log  # noqa: E402
 from zformation.sim.batch import run_batch  # noqa: E402
@@ -119,7 +122,9 @@ class Tls:
 
 
 def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
-             tmp: Path, fleet: Fleet, tls: Tls | None = None) -> dict:
+             tmp: Path, fleet: Fleet, tls: Tls | None = None, members: bool = False) -> dict:
+    """One run; `members`: the router admits only the fleet's members on its keys (a
+    fleet secret, zformation/net/members.py), which the flooder does not hold."""
     config, fleet_name, ids = fleet
     port = free_port()
     ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
@@ -132,10 +137,13 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
     def node(cert: str) -> list[str]:
         return ["--zenoh-config", tls.node(cert, ep), "--mode", "client"] if tls else []
 
-    def start(name: str, argv: list[str], **kw) -> None:
+    stranger = {k: v for k, v in os.environ.items() if k != SECRET_ENV}
+    member = {**stranger, SECRET_ENV: "bench-flood"} if members else stranger
+
+    def start(name: str, argv: list[str], env: dict = member, **kw) -> None:
         output = files.enter_context((tmp / f"{name}.out").open("w"))
         procs[name] = subprocess.Popen(argv, stdout=output, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, **kw)
+                                       stdin=subprocess.DEVNULL, env=env, **kw)
 
     with files:
         files.callback(stop, procs)  # last: once every output file is closed
@@ -151,7 +159,7 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
             identity = [str(tls.node(f"robot-{FLOODER_ID}", ep))] if tls else []
             start("flooder", [sys.executable, str(ROOT / "bench" / "flooder.py"), ep, fleet_name,
                               ",".join(map(str, ids)), str(10 * duration), *identity],
-                  preexec_fn=lambda: os.nice(nice))
+                  env=stranger, preexec_fn=lambda: os.nice(nice))
         start("world", zf("world", config, "--clock", clock, "--expect-recorder",
                           "--json", "--connect", ep, *sets, *node("world")))
         procs["world"].wait(timeout=1200)
@@ -163,7 +171,7 @@ def run_case(clock: str, flood: bool, shed: bool, duration: float, nice: int,
     robots = [next((e for e in status_events(texts[f"robot{rid}"]) if e.get("event") == "end"),
                    {}) for rid in ids]
     log = read_run_log(out)
-    row = {"clock": clock, "flood": flood, "shed": shed, "nice": nice,
+    row = {"clock": clock, "flood": flood, "shed": shed, "members": members, "nice": nice,
            "completed": world["end"]["completed"],
            "world_rejected": sum(world["end"]["rejected"].values()),
            "robots_rejected": [sum(r.get("rejected", {}).values()) for r in robots],
@@ -230,8 +238,10 @@ def tick_spacing(path: Path, fleet_name: str) -> dict:
                                       "latency") if k in detail}}
 
 
-CASES = ((False, True), (True, False), (True, True))  # (flood, shed): clean, plain, shedding
-CASES_TLS = ((False, True), (True, True))
+# (flood, shed, members): clean; flooded through a plain router, through its shedding, and
+# through a router admitting only the fleet's members
+CASES = ((False, True, True), (True, False, False), (True, True, False), (True, True, True))
+CASES_TLS = ((False, True, False), (True, True, False))
 
 
 def main() -> None:
@@ -257,9 +267,9 @@ def main() -> None:
         cases = CASES_TLS if tls else CASES
         rows = []
         for _ in range(args.repeat):
-            for flood, shed in cases:
+            for flood, shed, members in cases:
                 row = run_case(args.clock, flood, shed, args.duration, args.nice, Path(tmp),
-                               fleet, tls)
+                               fleet, tls, members)
                 log = row.pop("log")
                 row["equals_batch"] = None if args.clock == "realtime" else bool(
                     np.asarray(log.poses).shape == np.asarray(batch.poses).shape
@@ -267,9 +277,10 @@ def main() -> None:
                 print(json.dumps(row), flush=True)
                 rows.append(row)
     measure = "missed_periods" if args.clock == "realtime" else "wall_s"
-    summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}":
-               float(np.median([r[measure] for r in rows if (r["flood"], r["shed"]) == (f, s)]))
-               for f, s in cases}
+    summary = {f"{'flood' if f else 'clean'}{'+shed' if s else ''}{'+members' if m else ''}":
+               float(np.median([r[measure] for r in rows
+                                if (r["flood"], r["shed"], r["members"]) == (f, s, m)]))
+               for f, s, m in cases}
     result = {"machine": facts, "clock": args.clock, "duration": args.duration,
               "robots": len(fleet[2]), "fleet": fleet[1], "tls": args.tls, "rows": rows,
               f"median_{measure}": summary}

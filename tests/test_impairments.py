@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import os
 import queue
 import subprocess
 import time
@@ -27,6 +28,7 @@ from fleet import FIG5, FLEET, IDS, endpoint, events_of, launched, net_set, zf
 from zformation.analysis.metrics import compute_metrics, link_diagnostics
 from zformation.config import NetworkConfig, load_config
 from zformation.control.geometry import obstacle_from_dict
+from zformation.net.members import SECRET_ENV
 from zformation.net.messages import Command, Impair, LinkReport, MessageError, State, unpack
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 from zformation.runlog import RunLog, read_run_log
@@ -230,7 +232,9 @@ def test_lockstep_with_impairments_is_reproducible_and_depends_on_the_seed(proce
 # -- 4. a live `zformation impair` during a real-time run ---------------------------------
 @pytest.mark.slow
 @pytest.mark.timeout(180)
-def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes, tmp_path):
+def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes, tmp_path,
+                                                                       monkeypatch):
+    monkeypatch.setenv(SECRET_ENV, "live-impair")  # launch's and the operator's
     port = pick_free_port()
     launch, out = start_launch(processes, tmp_path, "realtime", ["scenario.duration=15"],
                                port, clock="realtime")
@@ -255,9 +259,13 @@ def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes,
                 report = reports.get(timeout=left)
                 reported[report.id] = max(report.t, reported.get(report.id, 0.0))
 
-    impair = subprocess.run(zf("impair", "--fleet", FLEET, "--all", "--loss", "100%",
-                               "--connect", endpoint(port)),
-                            capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    command = zf("impair", "--fleet", FLEET, "--all", "--loss", "100%",
+                 "--connect", endpoint(port))
+    stranger = subprocess.run(command, capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                              env={k: v for k, v in os.environ.items() if k != SECRET_ENV})
+    assert stranger.returncode == 1 and f"export the same {SECRET_ENV}" in stranger.stderr, \
+        stranger.stderr  # launch's router refused the put of a shell without its secret
+    impair = subprocess.run(command, capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert impair.returncode == 0, impair.stderr
     assert "links all of fleet paper: {'loss': '100%'}" in impair.stdout, impair.stdout
     launch.wait_event("world", "impair", 10, links=None, change={"loss": "100%"})

@@ -15,6 +15,7 @@ from typing import Any, NoReturn
 from zformation.config import Config
 from zformation.config.endpoints import NetOptions
 from zformation.errors import ConfigError, RunLogError
+from zformation.net import members
 from zformation.nodes import status
 
 EXIT_BAD_INPUT = 2
@@ -323,11 +324,11 @@ def cmd_world(args: argparse.Namespace) -> int:
         _ros2_extra("the ROS 2 stand-in world")
         from zformation.nodes.ros2_sim import Ros2SimNode
 
-        with open_bus(config, _net_options(args), "world") as bus:
+        with open_bus(config, _net_options(args), "world", members.WORLD) as bus:
             return Ros2SimNode(config, bus, stop, args.expect_recorder).run()
     from zformation.nodes.world import WorldNode
 
-    with open_bus(config, _net_options(args), "world") as bus:
+    with open_bus(config, _net_options(args), "world", members.WORLD) as bus:
         return WorldNode(config, bus, clock, stop, args.expect_recorder).run()
 
 
@@ -347,7 +348,8 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
         body = Ros2Body(config, args.id)
     stop = stop_event()
-    with open_bus(config, _net_options(args), "robot") as bus:
+    with open_bus(config, _net_options(args), "robot",
+                  members.robot_member(args.id)) as bus:
         return RobotNode(config, args.id, bus, stop, args.expect_recorder, body).run()
 
 
@@ -379,7 +381,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.overrides)
     ros2 = _ros2_tap(config, args.ros2_domain)
     stop = stop_event()
-    with open_bus(config, _net_options(args), "recorder") as bus:
+    with open_bus(config, _net_options(args), "recorder", members.RECORDER) as bus:
         return RecorderNode(config, bus, Path(args.out), stop, ros2).run()
 
 
@@ -557,13 +559,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+IMPAIR_ACK = 3.0  # s for the world to log an impair change as its event
+
+
 def cmd_impair(args: argparse.Namespace) -> int:
+    import contextlib
+    import threading
     import tomllib
 
     from zformation.config import NetworkConfig
     from zformation.config.links import LinkParams, apply_change
     from zformation.net import keys
-    from zformation.net.messages import Impair
+    from zformation.net.messages import Event, Impair, MessageError
     from zformation.net.zenoh_session import Bus, zenoh_config
 
     change: dict = {"clear": True} if args.clear else {}
@@ -588,9 +595,24 @@ def cmd_impair(args: argparse.Namespace) -> int:
             links.append([int(src), int(dst)])
     options = NetOptions(connect=tuple(args.connect), mode=args.mode,
                          zenoh_config=args.zenoh_config)
-    with Bus(zenoh_config(NetworkConfig(), options, "impair")) as bus:
+    acknowledged = threading.Event()
+
+    def on_event(key: str, payload: bytes) -> None:
+        with contextlib.suppress(MessageError):
+            event = Event.decode(payload)
+            if event.kind == "impair" and event.detail.get("change") == change:
+                acknowledged.set()
+
+    with Bus(zenoh_config(NetworkConfig(), options, "impair",
+                         member=members.OPERATOR)) as bus:
+        bus.subscribe(keys.world_key(args.fleet, "events"), on_event)
         bus.put(keys.control_key(args.fleet, "impair"), Impair(change, links).encode())
-        time.sleep(0.2)  # let the put leave before the session closes
+        if not acknowledged.wait(IMPAIR_ACK):
+            print(f"zformation impair: no world of fleet {args.fleet} acknowledged the change "
+                  f"within {IMPAIR_ACK:g} s. Is the fleet running there? A launch's router "
+                  f"admits only its own processes: export the same {members.SECRET_ENV} "
+                  f"in this shell and in launch's", file=sys.stderr)
+            return 1
     print(f"links {links or 'all'} of fleet {args.fleet}: {change}")
     return 0
 
@@ -603,7 +625,7 @@ def cmd_router_config(args: argparse.Namespace) -> int:
     command = " ".join(["zformation router-config", args.config,
                         *(f"--set {o}" for o in args.overrides),
                         *(f"--listen {e}" for e in args.listen)])
-    print(router_config(config, tuple(args.listen), command), end="")
+    print(router_config(config, tuple(args.listen), command, members.fleet_secret()), end="")
     return 0
 
 
@@ -616,7 +638,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     options = NetOptions(listen=tuple(args.listen), zenoh_config=args.zenoh_config)
     shedding = None
     if args.config is not None:
-        shedding = interceptors(load_config(args.config, args.overrides))
+        shedding = interceptors(load_config(args.config, args.overrides),
+                                members.fleet_secret())
     elif args.overrides:
         raise ConfigError("--set", "needs a scenario config file")
     stop = stop_event()
@@ -626,7 +649,8 @@ def cmd_router(args: argparse.Namespace) -> int:
         say("router", f"Zenoh router listening on {', '.join(endpoints)}"
                       + ("" if shedding is None else f"; shedding floods on the keys of "
                                                      f"fleet {args.config}"))
-        status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None)
+        status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None,
+                    members_only=shedding is not None and "access_control" in shedding)
         while not stop.wait(0.5):
             pass
     return 0

@@ -105,10 +105,12 @@ def sync_with_recorder(bus: Bus, fleet: str, role: str) -> None:
         say(role, f"the recorder did not confirm it has our messages within {SYNC_TIMEOUT:g} s")
 
 
-def open_bus(config: Config, options: NetOptions, role: str) -> Bus:
-    """The node's session; a client started before its router waits for it (saying so)
+def open_bus(config: Config, options: NetOptions, role: str,
+             member: str | None = None, secret: str | None = None) -> Bus:
+    """The node's session (as fleet `member`, if it is one, of the fleet of `secret`, by
+    default $ZF_FLEET_SECRET); a client started before its router waits for it (saying so)
     up to runtime.join_timeout, as a peer would."""
-    zconfig = zenoh_config(config.network, options, role)
+    zconfig = zenoh_config(config.network, options, role, member=member, secret=secret)
     endpoints = ", ".join(json.loads(zconfig.get_json("connect/endpoints")))
     return Bus(zconfig, wait=config.runtime.join_timeout,
                waiting=lambda: say(role, f"no router at {endpoints} yet: waiting up to "

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -24,7 +25,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from zformation.config import Config
-from zformation.net import keys
+from zformation.net import keys, members
 from zformation.net.messages import Event, MessageError, Truth
 from zformation.net.zenoh_session import Bus, NetOptions
 from zformation.nodes import status
@@ -74,6 +75,12 @@ class Launcher:
         self.ros2_domain = ros2_domain
         self.children: list[Child] = []
         self.inbox = Inbox()
+        # the routed star's router admits only the fleet's members (zformation.net.members)
+        self.secret = members.fleet_secret()
+        if self.secret is None and self.routed():
+            self.secret = secrets.token_hex(16)
+        self.env = os.environ if self.secret is None else {**os.environ,
+                                                           members.SECRET_ENV: self.secret}
 
     def _net_args(self) -> list[str]:
         args = []
@@ -90,7 +97,7 @@ class Launcher:
                *((*self.config_args, *self._net_args()) if config else ())]
         if status.enabled() and role != "router":
             cmd.append("--json")  # the children's status lines join ours on stdout
-        child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL,
+        child = Child(role, subprocess.Popen(cmd, stdin=subprocess.DEVNULL, env=self.env,
                                              start_new_session=True))
         self.children.append(child)
         say("launch", f"started {role}: pid {child.pid}")
@@ -126,6 +133,11 @@ class Launcher:
             if not _endpoint_ready(endpoint, 15.0):
                 say("launch", f"the router does not listen on {endpoint}")
                 return 1
+            if members.fleet_secret() is None:
+                say("launch", f"only this launch's processes may publish on "
+                              f"{keys.fleet_prefix(self.config.scenario.name)}; to change its "
+                              f"links from another shell (zformation impair), export "
+                              f"{members.SECRET_ENV} in both before launching")
             world_args += ["--connect", endpoint]
         else:
             for e in self.options.listen:
@@ -142,7 +154,8 @@ class Launcher:
         for rid in self.config.ids:
             self.spawn(f"robot {rid}", ["robot", "--id", str(rid), "--expect-recorder"])
         # a router busy with a large fleet's joins may take long to answer: wait as they do
-        with open_bus(self.config, self.options, "launch") as bus:
+        with open_bus(self.config, self.options, "launch", members.LAUNCH,
+                      self.secret) as bus:
             fleet = self.config.scenario.name
             bus.subscribe(keys.world_key(fleet, "truth"), self.inbox.sample)
             bus.watch_liveliness(keys.alive_key(fleet, "robot", "*"), self.inbox.liveliness)
