@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, settings
 
 from zformation.analysis.metrics import compute_metrics
 from zformation.config import load_config
+from zformation.net.members import SECRET_ENV
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
 
@@ -57,6 +58,12 @@ def pick_free_port() -> int:
             _handed_out.add(port)
             return port
     raise RuntimeError("no free loopback port found")
+
+
+@pytest.fixture(autouse=True)
+def no_fleet_secret(monkeypatch):
+    """No test inherits a developer's ZF_FLEET_SECRET: a test that wants one sets it."""
+    monkeypatch.delenv(SECRET_ENV, raising=False)
 
 
 @pytest.fixture

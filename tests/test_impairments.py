@@ -261,16 +261,16 @@ def test_live_impair_in_realtime_shows_in_the_log_and_the_diagnostics(processes,
 
     command = zf("impair", "--fleet", FLEET, "--all", "--loss", "100%",
                  "--connect", endpoint(port))
-    stranger = subprocess.run(command, capture_output=True, text=True, timeout=30, cwd=tmp_path,
-                              env={k: v for k, v in os.environ.items() if k != SECRET_ENV})
-    assert stranger.returncode == 1 and f"export the same {SECRET_ENV}" in stranger.stderr, \
-        stranger.stderr  # launch's router refused the put of a shell without its secret
     impair = subprocess.run(command, capture_output=True, text=True, timeout=30, cwd=tmp_path)
     assert impair.returncode == 0, impair.stderr
     assert "links all of fleet paper: {'loss': '100%'}" in impair.stdout, impair.stdout
     launch.wait_event("world", "impair", 10, links=None, change={"loss": "100%"})
     for i in IDS:
         launch.wait_event("robot", "impair", 10, robot=i, links=None, change={"loss": "100%"})
+    stranger = subprocess.run(command, capture_output=True, text=True, timeout=30, cwd=tmp_path,
+                              env={k: v for k, v in os.environ.items() if k != SECRET_ENV})
+    assert stranger.returncode == 1 and f"export the same {SECRET_ENV}" in stranger.stderr, \
+        stranger.stderr  # launch's router refused the put of a shell without its secret
     assert launch.wait(120) == 0, launch.text()
 
     log = read_run_log(out)

@@ -16,7 +16,8 @@ from tests.fleet import FLEET, endpoint, wait_listening, zf
 from tests.test_shedding import CONFIG, FIG5, STARTUP, client, sure
 from zformation.config.endpoints import NetOptions
 from zformation.net import keys
-from zformation.net.members import SECRET_ENV, member_zid, members, robot_member
+from zformation.net.members import (RECORDER, SECRET_ENV, WORLD, Member, member_zid,
+                                     members, robot_member)
 from zformation.net.shedding import interceptors
 from zformation.net.zenoh_session import zenoh_config
 
@@ -26,24 +27,26 @@ SECRET = "test-members-secret"
 def test_member_ids_are_valid_distinct_and_keyed_by_the_secret():
     names = members(CONFIG.ids)
     assert len(set(names)) == len(names) == 4 + len(CONFIG.ids)
-    ids = {member_zid(SECRET, m) for m in names}
+    ids = {member_zid(SECRET, FLEET, m) for m in names}
     assert len(ids) == len(names)
     assert all(len(z) == 32 and z[0] != "0" for z in ids)
-    assert member_zid(SECRET, "world") == member_zid(SECRET, "world")
-    assert member_zid("another secret", "world") != member_zid(SECRET, "world")
+    world = member_zid(SECRET, FLEET, "world")
+    assert member_zid(SECRET, FLEET, "world") == world
+    assert member_zid("another secret", FLEET, "world") != world
+    assert member_zid(SECRET, "another fleet", "world") != world
     for zid in ids:  # Zenoh takes each as a session id
         zenoh.Config().insert_json5("id", f'"{zid}"')
 
 
 def test_a_node_takes_its_members_id_only_with_a_secret(monkeypatch):
     monkeypatch.delenv(SECRET_ENV, raising=False)
-    plain = zenoh_config(CONFIG.network, NetOptions(), "robot", member=robot_member(2))
+    robot2 = Member(FLEET, robot_member(2))
+    plain = zenoh_config(CONFIG.network, NetOptions(), "robot", member=robot2)
     assert "id" not in json_keys(plain)
-    keyed = zenoh_config(CONFIG.network, NetOptions(), "robot", member=robot_member(2),
-                         secret=SECRET)
-    assert keyed.get_json("id") == f'"{member_zid(SECRET, "robot-2")}"'
+    keyed = zenoh_config(CONFIG.network, NetOptions(), "robot", member=robot2, secret=SECRET)
+    assert keyed.get_json("id") == f'"{member_zid(SECRET, FLEET, "robot-2")}"'
     monkeypatch.setenv(SECRET_ENV, SECRET)
-    assert zenoh_config(CONFIG.network, NetOptions(), "robot", member="robot-2").get_json(
+    assert zenoh_config(CONFIG.network, NetOptions(), "robot", member=robot2).get_json(
         "id") == keyed.get_json("id")
     assert "id" not in json_keys(zenoh_config(CONFIG.network, NetOptions(), "view"))
 
@@ -56,7 +59,7 @@ def test_no_acl_without_a_secret_and_every_member_in_it():
     assert "access_control" not in interceptors(CONFIG)
     acl = interceptors(CONFIG, SECRET)["access_control"]
     zids = next(s["zids"] for s in acl["subjects"] if s["id"] == "members")
-    assert sorted(zids) == sorted(member_zid(SECRET, m) for m in members(CONFIG.ids))
+    assert sorted(zids) == sorted(member_zid(SECRET, FLEET, m) for m in members(CONFIG.ids))
 
 
 @pytest.fixture
@@ -71,7 +74,7 @@ def members_router(processes, free_port):
 
 def as_member(port: int, member: str) -> zenoh.Config:
     config = client(port)
-    config.insert_json5("id", f'"{member_zid(SECRET, member)}"')
+    config.insert_json5("id", f'"{member_zid(SECRET, FLEET, member)}"')
     return config
 
 
@@ -96,11 +99,52 @@ def test_the_router_refuses_a_strangers_puts_and_tokens_on_the_fleets_keys(membe
         state = f"zf/{FLEET}/robot/1/state/0/0"
         sure(stranger, state, b"stranger")
         sure(stranger, "0/robot1/cmd_vel", b"stranger")  # ROS 2's keys stay open to all
-        token = stranger.liveliness().declare_token(keys.alive_key(FLEET, "robot", 3))
+        forged = stranger.liveliness().declare_token(keys.alive_key(FLEET, "robot", 3))
         sure(member, state, b"member")
+        token = member.liveliness().declare_token(keys.alive_key(FLEET, "robot", 1))
         with cond:
-            assert cond.wait_for(lambda: len(got) >= 2, 10), got
+            assert cond.wait_for(lambda: len(got) >= 2 and alive, 10), (got, alive)
         time.sleep(0.3)  # what else was coming has come
+        forged.undeclare()
         token.undeclare()
     assert sorted(got) == [("0/robot1/cmd_vel", b"stranger"), (state, b"member")]
-    assert alive == []
+    assert {key for key, _ in alive} == {keys.alive_key(FLEET, "robot", 1)}  # up, then gone
+
+
+def test_only_a_member_serves_the_fleets_queries(members_router):
+    """A stranger's queryable on the recorder's sync key never answers a member's query
+    (a forged confirmation would let nodes leave before the recorder has their messages);
+    the recorder's does."""
+    sync = keys.sync_key(FLEET)
+    with zenoh.open(client(members_router)) as stranger, \
+            zenoh.open(as_member(members_router, RECORDER)) as recorder, \
+            zenoh.open(as_member(members_router, WORLD)) as world:
+        stranger.declare_queryable(sync, lambda query: query.reply(sync, b"forged"))
+        time.sleep(0.5)  # the declaration reaches the router (or is refused there)
+        assert answers(world, sync) == []
+        recorder.declare_queryable(sync, lambda query: query.reply(sync, b"recorder"))
+        time.sleep(0.5)
+        assert answers(world, sync) == [b"recorder"]
+
+
+def answers(session: zenoh.Session, key: str) -> list[bytes]:
+    return [reply.ok.payload.to_bytes() for reply in session.get(key, timeout=2.0)
+            if reply.ok is not None]
+
+
+def test_a_routers_own_acl_stays_with_a_secret(processes, free_port, tmp_path):
+    """The ACL of a router's Zenoh config file (router-tls.json5's: robot k on its own
+    keys) is not replaced by the members' one."""
+    own = tmp_path / "router.json5"
+    own.write_text(json.dumps({"access_control": {
+        "enabled": True, "default_permission": "allow",
+        "rules": [{"id": "all", "permission": "allow", "messages": ["put"],
+                   "flows": ["ingress"], "key_exprs": ["**"]}],
+        "subjects": [{"id": "anyone"}],
+        "policies": [{"id": "all", "rules": ["all"], "subjects": ["anyone"]}]}}))
+    proc = processes.start(zf("router", FIG5, "--listen", endpoint(free_port), "--json",
+                              "--zenoh-config", own), "router",
+                           env={**os.environ, SECRET_ENV: SECRET})
+    event = proc.wait_event("router", "listening", STARTUP)
+    assert event["members_only"] is False
+    assert f"{own}'s access control stays" in proc.text()

@@ -178,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--mode", choices=("peer", "client"), default="client")
     p.add_argument("--zenoh-config", default=None, metavar="FILE")
+    p.add_argument("--no-wait", action="store_true",
+                   help="do not wait for the world's acknowledgement (a fleet of ROS 2 "
+                        "bodies has no world that gives one)")
 
     p = sub.add_parser("router", help="a Zenoh router: the hub that `launch` starts, or "
                                       "that of a deployment across machines")
@@ -604,14 +607,17 @@ def cmd_impair(args: argparse.Namespace) -> int:
                 acknowledged.set()
 
     with Bus(zenoh_config(NetworkConfig(), options, "impair",
-                         member=members.OPERATOR)) as bus:
+                         member=members.Member(args.fleet, members.OPERATOR))) as bus:
         bus.subscribe(keys.world_key(args.fleet, "events"), on_event)
         bus.put(keys.control_key(args.fleet, "impair"), Impair(change, links).encode())
-        if not acknowledged.wait(IMPAIR_ACK):
+        if args.no_wait:
+            time.sleep(0.2)  # let the put leave before the session closes
+        elif not acknowledged.wait(IMPAIR_ACK):
             print(f"zformation impair: no world of fleet {args.fleet} acknowledged the change "
                   f"within {IMPAIR_ACK:g} s. Is the fleet running there? A launch's router "
                   f"admits only its own processes: export the same {members.SECRET_ENV} "
-                  f"in this shell and in launch's", file=sys.stderr)
+                  f"in this shell and in launch's. (A fleet of ROS 2 bodies has no world to "
+                  f"acknowledge: use --no-wait.)", file=sys.stderr)
             return 1
     print(f"links {links or 'all'} of fleet {args.fleet}: {change}")
     return 0
@@ -644,13 +650,20 @@ def cmd_router(args: argparse.Namespace) -> int:
         raise ConfigError("--set", "needs a scenario config file")
     stop = stop_event()
     config = zenoh_config(NetworkConfig(), options, "router", shedding)
+    if shedding and "access_control" in shedding and args.zenoh_config and json.loads(
+            zenoh_config(NetworkConfig(), options, "router").get_json("access_control/enabled")):
+        # the file's ACL (TLS certificates: robot k on its own keys) is the stricter
+        shedding.pop("access_control")
+        config = zenoh_config(NetworkConfig(), options, "router", shedding)
+        say("router", f"{members.SECRET_ENV} is set, but {args.zenoh_config}'s access control "
+                      f"stays: no members' ACL by Zenoh id on top of it")
     with Bus(config):
         endpoints = listen_endpoints(config)
         say("router", f"Zenoh router listening on {', '.join(endpoints)}"
                       + ("" if shedding is None else f"; shedding floods on the keys of "
                                                      f"fleet {args.config}"))
         status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None,
-                    members_only=shedding is not None and "access_control" in shedding)
+                    members_only=bool(shedding) and "access_control" in shedding)
         while not stop.wait(0.5):
             pass
     return 0

@@ -5,9 +5,10 @@ that reaches the receivers is refused by each of them, in Python. Without TLS th
 knows a client only by its Zenoh id, which the client chooses. So every member of a run
 takes an id derived from a secret it shares with the router (``ZF_FLEET_SECRET``, which
 `launch` draws at random for its own router and hands to its children), and the router
-lets only those ids put, query, or declare liveliness tokens on ``zf/<fleet>/**``. Anyone
-else (a laptop with another fleet's config, a second fleet of the same name, a broken
-tool) may still subscribe to the fleet and use every other key (ROS 2's among them).
+lets only those ids put, query, serve or answer queries, or declare liveliness tokens on
+``zf/<fleet>/**``. Anyone else (a laptop with another fleet's config, a second fleet of
+the same name, a broken tool) may still subscribe to the fleet, watch its liveliness, and
+use every other key (ROS 2's among them).
 
 This keeps out mistakes and strangers who do not hold the secret; it is not
 authentication: Zenoh ids travel in clear on the wire, so whoever can read the traffic
@@ -19,11 +20,18 @@ from __future__ import annotations
 
 import hashlib
 import os
+from typing import NamedTuple
 
 from zformation.net import keys
 
 SECRET_ENV = "ZF_FLEET_SECRET"
 WORLD, RECORDER, LAUNCH, OPERATOR = "world", "recorder", "launch", "operator"
+
+
+class Member(NamedTuple):
+    """A process of a fleet that publishes on its keys: `name` (of ``members``) in `fleet`."""
+    fleet: str
+    name: str
 
 
 def fleet_secret() -> str | None:
@@ -42,20 +50,22 @@ def members(ids: tuple[int, ...]) -> tuple[str, ...]:
     return (WORLD, RECORDER, LAUNCH, OPERATOR, *map(robot_member, ids))
 
 
-def member_zid(secret: str, member: str) -> str:
-    """`member`'s Zenoh id: 16 bytes keyed by the secret, as 32 hex digits (the top bit set:
-    Zenoh refuses an id with a leading zero)."""
-    digest = hashlib.blake2b(member.encode(), key=secret.encode()[:64], digest_size=16)
+def member_zid(secret: str, fleet: str, member: str) -> str:
+    """`member`'s Zenoh id in `fleet`: 16 bytes keyed by the secret, as 32 hex digits (the
+    top bit set: Zenoh refuses an id with a leading zero). Two fleets sharing a secret
+    share no id: neither can act as the other's member, nor collide on one router."""
+    digest = hashlib.blake2b(f"{fleet}/{member}".encode(), key=secret.encode()[:64],
+                             digest_size=16)
     return f"{int(digest.hexdigest(), 16) | 1 << 127:032x}"
 
 
 def access_control(fleet: str, ids: tuple[int, ...], secret: str) -> dict[str, object]:
-    """The router's ``access_control``: on the fleet's keys only members may put, query or
-    declare liveliness tokens; everything else is allowed to everyone. (Zenoh's ACL
-    allows a message when any subject of its client allows it: a member is also
-    "anyone", whose policy denies.)"""
+    """The router's ``access_control``: on the fleet's keys only members may put, query,
+    serve queries (the recorder's sync, the run's start) and reply, or declare liveliness
+    tokens; everything else is allowed to everyone. (Zenoh's ACL allows a message when any
+    subject of its client allows it: a member is also "anyone", whose policy denies.)"""
     own = [keys.fleet_prefix(fleet)]
-    guarded = ["put", "delete", "query", "liveliness_token"]
+    guarded = ["put", "delete", "query", "declare_queryable", "reply", "liveliness_token"]
     return {
         "enabled": True,
         "default_permission": "allow",
@@ -66,7 +76,8 @@ def access_control(fleet: str, ids: tuple[int, ...], secret: str) -> dict[str, o
              "messages": guarded, "key_exprs": own},
         ],
         "subjects": [{"id": "anyone"},
-                     {"id": "members", "zids": [member_zid(secret, m) for m in members(ids)]}],
+                     {"id": "members",
+                      "zids": [member_zid(secret, fleet, m) for m in members(ids)]}],
         "policies": [{"id": "strangers", "rules": ["strangers"], "subjects": ["anyone"]},
                      {"id": "members", "rules": ["members"], "subjects": ["members"]}],
     }

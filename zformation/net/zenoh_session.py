@@ -20,7 +20,7 @@ import zenoh
 from zformation.config import NetworkConfig
 from zformation.config.endpoints import NetOptions, check_endpoint
 from zformation.errors import ConfigError
-from zformation.net.members import fleet_secret, member_zid
+from zformation.net.members import Member, fleet_secret, member_zid
 
 PEER_LISTEN = ("tcp/127.0.0.1:0",)
 OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
@@ -28,7 +28,7 @@ OPEN_RETRY = 0.25  # s between two attempts of a client to reach its router
 
 def zenoh_config(network: NetworkConfig, options: NetOptions, role: str,
                  shedding: dict[str, Any] | None = None,
-                 member: str | None = None, secret: str | None = None) -> zenoh.Config:
+                 member: Member | None = None, secret: str | None = None) -> zenoh.Config:
     """A Zenoh config for `role` ("world", "router" or any other node); `shedding`: the
     interceptors of a router (``zformation.net.shedding``), over those of a config file;
     `member`: the fleet member this node is, whose Zenoh id it takes when the fleet has a
@@ -77,7 +77,7 @@ def zenoh_config(network: NetworkConfig, options: NetOptions, role: str,
         config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     secret = secret or fleet_secret()
     if member is not None and secret is not None:
-        config.insert_json5("id", json.dumps(member_zid(secret, member)))
+        config.insert_json5("id", json.dumps(member_zid(secret, *member)))
     for key, value in (shedding or {}).items():
         if key == "qos":
             config.insert_json5("qos/network", json.dumps(value["network"]))

@@ -15,6 +15,7 @@ from typing import Any
 
 from zformation.config import Config
 from zformation.net import keys
+from zformation.net.members import Member
 from zformation.net.zenoh_session import Bus, NetOptions, zenoh_config
 
 
@@ -110,7 +111,8 @@ def open_bus(config: Config, options: NetOptions, role: str,
     """The node's session (as fleet `member`, if it is one, of the fleet of `secret`, by
     default $ZF_FLEET_SECRET); a client started before its router waits for it (saying so)
     up to runtime.join_timeout, as a peer would."""
-    zconfig = zenoh_config(config.network, options, role, member=member, secret=secret)
+    zconfig = zenoh_config(config.network, options, role, secret=secret,
+                           member=None if member is None else Member(config.scenario.name, member))
     endpoints = ", ".join(json.loads(zconfig.get_json("connect/endpoints")))
     return Bus(zconfig, wait=config.runtime.join_timeout,
                waiting=lambda: say(role, f"no router at {endpoints} yet: waiting up to "
