@@ -148,3 +148,24 @@ def test_a_routers_own_acl_stays_with_a_secret(processes, free_port, tmp_path):
     event = proc.wait_event("router", "listening", STARTUP)
     assert event["members_only"] is False
     assert f"{own}'s access control stays" in proc.text()
+
+
+def test_a_stranger_is_not_told_who_subscribes_so_its_puts_stay_home(members_router):
+    """A client's session sends a put only where it knows of a subscriber: the router
+    tells a stranger of none on the fleet's keys, so a stranger's flood never leaves it."""
+    state = f"zf/{FLEET}/robot/1/state/0/0"
+    with zenoh.open(as_member(members_router, robot_member(2))) as subscriber, \
+            zenoh.open(client(members_router)) as stranger, \
+            zenoh.open(as_member(members_router, robot_member(1))) as member:
+        subscriber.declare_subscriber(state, lambda sample: None)
+        ros2 = subscriber.declare_subscriber("0/robot1/cmd_vel", lambda sample: None)
+        theirs = stranger.declare_publisher(state)
+        ours = member.declare_publisher(state)
+        cmd_vel = stranger.declare_publisher("0/robot1/cmd_vel")
+        deadline = time.monotonic() + 10
+        while not (ours.matching_status.matching and cmd_vel.matching_status.matching):
+            assert time.monotonic() < deadline, "the member never saw the subscriber"
+            time.sleep(0.05)
+        time.sleep(0.3)  # what the router would tell the stranger has come
+        assert theirs.matching_status.matching is False
+        ros2.undeclare()

@@ -62,8 +62,11 @@ def member_zid(secret: str, fleet: str, member: str) -> str:
 def access_control(fleet: str, ids: tuple[int, ...], secret: str) -> dict[str, object]:
     """The router's ``access_control``: on the fleet's keys only members may put, query,
     serve queries (the recorder's sync, the run's start) and reply, or declare liveliness
-    tokens; everything else is allowed to everyone. (Zenoh's ACL allows a message when any
-    subject of its client allows it: a member is also "anyone", whose policy denies.)"""
+    tokens, and only members are told who subscribes or serves there (so that a stranger's
+    session drops its puts itself, and the router need not read them: measured in
+    bench/bench_flood.py); everything else is allowed to everyone. (Zenoh's ACL allows a
+    message when any subject of its client allows it: a member is also "anyone", whose
+    policy denies.)"""
     own = [keys.fleet_prefix(fleet)]
     guarded = ["put", "delete", "query", "declare_queryable", "reply", "liveliness_token"]
     return {
@@ -72,12 +75,17 @@ def access_control(fleet: str, ids: tuple[int, ...], secret: str) -> dict[str, o
         "rules": [
             {"id": "strangers", "permission": "deny", "flows": ["ingress"],
              "messages": guarded, "key_exprs": own},
+            # nor learn who subscribes or serves there: a stranger's own session then sees
+            # no match for a put on the fleet's keys and drops it before the wire
+            {"id": "unseen", "permission": "deny", "flows": ["egress"],
+             "messages": ["declare_subscriber", "declare_queryable"], "key_exprs": own},
             {"id": "members", "permission": "allow", "flows": ["ingress"],
              "messages": guarded, "key_exprs": own},
         ],
         "subjects": [{"id": "anyone"},
                      {"id": "members",
                       "zids": [member_zid(secret, fleet, m) for m in members(ids)]}],
-        "policies": [{"id": "strangers", "rules": ["strangers"], "subjects": ["anyone"]},
+        "policies": [{"id": "strangers", "rules": ["strangers", "unseen"],
+                      "subjects": ["anyone"]},
                      {"id": "members", "rules": ["members"], "subjects": ["members"]}],
     }
