@@ -16,8 +16,15 @@ from tests.fleet import FLEET, endpoint, wait_listening, zf
 from tests.test_shedding import CONFIG, FIG5, STARTUP, client, sure
 from zformation.config.endpoints import NetOptions
 from zformation.net import keys
-from zformation.net.members import (RECORDER, SECRET_ENV, WORLD, Member, member_zid,
-                                     members, robot_member)
+from zformation.net.members import (
+    RECORDER,
+    SECRET_ENV,
+    WORLD,
+    Member,
+    member_zid,
+    members,
+    robot_member,
+)
 from zformation.net.shedding import interceptors
 from zformation.net.zenoh_session import zenoh_config
 

@@ -663,7 +663,7 @@ def cmd_router(args: argparse.Namespace) -> int:
                       + ("" if shedding is None else f"; shedding floods on the keys of "
                                                      f"fleet {args.config}"))
         status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None,
-                    members_only=bool(shedding) and "access_control" in shedding)
+                    members_only=shedding is not None and "access_control" in shedding)
         while not stop.wait(0.5):
             pass
     return 0

@@ -244,17 +244,26 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
-    # every frame at once: one k-d tree over the frames stacked apart in z (no pair across
-    # two frames is nearer than `reach`), pairs (frame, i, j) keyed f·N² + i·N + j
-    reach = max(collide, 1e-9) * 4.0
-    frames = np.nan_to_num(xy, nan=1e12).reshape(-1, 2)
-    z = np.repeat(np.arange(len(xy)) * 2.0 * reach, n)[:, None]
+    # every frame at once: one k-d tree over the present robots of all frames, stacked apart
+    # in z (no pair across two frames is nearer than `reach`), pairs (frame, i, j) keyed
+    # f·N² + i·N + j; `reach` grown until a pair is within it: the smallest gap is then exact
     from scipy.spatial import cKDTree
 
-    pairs = cKDTree(np.hstack([frames, z])).query_pairs(reach, output_type="ndarray")
-    pairs = np.sort(pairs.reshape(-1, 2), axis=1)
-    gaps = norms(frames[pairs[:, 0]] - frames[pairs[:, 1]])
-    near = gaps < reach
+    index = np.flatnonzero(~np.isnan(xy).any(axis=2).reshape(-1))  # f·N + i, absent left out
+    if len(index) < 2:
+        return float("inf"), 0
+    points, frame = xy.reshape(-1, 2)[index], index // n
+    span = float(np.hypot(*np.ptp(points, axis=0)))  # no two robots of a frame farther apart
+    reach = max(collide, 1e-9) * 4.0
+    while True:
+        z = (frame * 2.0 * reach)[:, None]
+        pairs = cKDTree(np.hstack([points, z])).query_pairs(reach, output_type="ndarray")
+        pairs = np.sort(index[pairs.reshape(-1, 2)], axis=1)
+        gaps = norms(xy.reshape(-1, 2)[pairs[:, 0]] - xy.reshape(-1, 2)[pairs[:, 1]])
+        near = gaps < reach
+        if near.any() or reach > span:
+            break
+        reach *= 4.0
     smallest = float(gaps[near].min()) if near.any() else float("inf")
     hits = pairs[gaps < collide]
     frame, i, j = hits[:, 0] // n, hits[:, 0] % n, hits[:, 1] % n
