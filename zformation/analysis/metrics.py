@@ -11,12 +11,13 @@ import contextlib
 import json
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
 from zformation.config import Config, parse_config
 from zformation.control.geometry import ObstacleSet, norms
-from zformation.control.pairs import close_pairs
+from zformation.control.pairs import close_pairs, grid_candidates
 from zformation.net import keys
 from zformation.net.messages import Event, MessageError, is_counts
 from zformation.net.plan_message import PlanMessage
@@ -63,7 +64,8 @@ def judged_pairs(config: Config, final_xy: np.ndarray) -> np.ndarray:
         d_star = config.desired_distances()
         nearest = np.min(d_star + np.diag(np.full(n, np.inf)), axis=1)
         return np.argwhere(np.triu(d_star <= 1.01 * nearest[:, None], 1))
-    return close_pairs(np.nan_to_num(final_xy, nan=1e12), config.control.interaction_range)
+    present = np.flatnonzero(~np.isnan(final_xy).any(axis=1))  # absent robots: no pair
+    return present[close_pairs(final_xy[present], config.control.interaction_range)]
 
 
 def pair_distances(xy: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -244,32 +246,48 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
-    # every frame at once: one k-d tree over the present robots of all frames, stacked apart
-    # in z (no pair across two frames is nearer than `reach`), pairs (frame, i, j) keyed
-    # f·N² + i·N + j; `reach` grown until a pair is within it: the smallest gap is then exact
-    from scipy.spatial import cKDTree
-
+    # every frame at once: pairs of present robots within `reach` of each other in one
+    # frame (one grid, the frame a group), keyed f·N² + i·N + j; the smallest gap among
+    # them, or, when none is within `reach`, of each robot's nearest in its frame
     index = np.flatnonzero(~np.isnan(xy).any(axis=2).reshape(-1))  # f·N + i, absent left out
     if len(index) < 2:
         return float("inf"), 0
-    points, frame = xy.reshape(-1, 2)[index], index // n
-    span = float(np.hypot(*np.ptp(points, axis=0)))  # no two robots of a frame farther apart
+    flat = xy.reshape(-1, 2)
+    points, frame = flat[index], index // n
     reach = max(collide, 1e-9) * 4.0
-    while True:
-        z = (frame * 2.0 * reach)[:, None]
-        pairs = cKDTree(np.hstack([points, z])).query_pairs(reach, output_type="ndarray")
-        pairs = np.sort(index[pairs.reshape(-1, 2)], axis=1)
-        gaps = norms(xy.reshape(-1, 2)[pairs[:, 0]] - xy.reshape(-1, 2)[pairs[:, 1]])
-        near = gaps < reach
-        if near.any() or reach > span:
-            break
-        reach *= 4.0
-    smallest = float(gaps[near].min()) if near.any() else float("inf")
+    pairs = grid_candidates(points, reach, frame)
+    if pairs is None:  # a grid too large to key: a k-d tree over the frames stacked in z
+        pairs = _stacked_tree(points, frame, reach).query_pairs(reach, output_type="ndarray")
+    pairs = np.sort(index[pairs.reshape(-1, 2)], axis=1)
+    gaps = norms(flat[pairs[:, 0]] - flat[pairs[:, 1]])
+    near = gaps < reach
+    smallest = float(gaps[near].min()) if near.any() else _nearest(points, frame)
     hits = pairs[gaps < collide]
     frame, i, j = hits[:, 0] // n, hits[:, 0] % n, hits[:, 1] % n
     key = (frame * n + i) * n + j
     onsets = np.count_nonzero((frame == 0) | ~np.isin(key - n * n, key))
     return smallest, int(onsets)
+
+
+def _stacked(points: np.ndarray, frame: np.ndarray, apart: float) -> np.ndarray:
+    """Points (P, 2) as (P, 3), their frames stacked in z, 2·`apart` between two."""
+    return np.hstack([points, (frame * 2.0 * apart)[:, None]])
+
+
+def _stacked_tree(points: np.ndarray, frame: np.ndarray, apart: float) -> Any:
+    """A k-d tree of points (P, 2) with their frames stacked in z (``_stacked``)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(_stacked(points, frame, apart))
+
+
+def _nearest(points: np.ndarray, frame: np.ndarray) -> float:
+    """The smallest distance between two points (P, 2) of one frame (inf: no frame has two):
+    each point's nearest, with the frames stacked farther apart than any two of a frame."""
+    span = float(np.hypot(*np.ptp(points, axis=0))) + 1.0
+    gaps, _ = _stacked_tree(points, frame, span).query(_stacked(points, frame, span), k=2)
+    within = gaps[:, 1] <= span
+    return float(gaps[within, 1].min()) if within.any() else float("inf")
 
 
 LINK_COUNTS = ("received", "dropped", "duplicated", "reordered", "corrupted")
