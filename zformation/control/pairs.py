@@ -14,6 +14,8 @@ DENSE_NEIGHBOUR_LIMIT = 96  # above this many points, the search uses a grid of 
 # a cell and the four neighbours after it (of eight): each pair of cells is looked at once
 FORWARD = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
 CELLS_MAX = 2**40  # cells of a grid, beyond which its keys are no longer exact: a k-d tree
+REACH_CELLS = 1e6  # cells from the origin within which a point's cell is its own, not its
+# neighbour's, despite rounding (the side's margin of 1e-9 against a rounding of 1e-16)
 
 
 def _close_matrix(points: np.ndarray, distance: float) -> np.ndarray:
@@ -28,11 +30,13 @@ def grid_candidates(points: np.ndarray, distance: float,
     adjacent cells of a grid of side just above `distance`: every pair closer than that is
     among them (and more), in no order. None when the grid would be too large to key."""
     side = distance * (1.0 + 1e-9)  # a pair closer than `distance` is at most a cell apart
+    if not np.isfinite(points).all() or not np.abs(points).max() < REACH_CELLS * side:
+        return None
     cell = np.floor(points / side)
     cell -= cell.min(axis=0)
     width = cell[:, 1].max() + 3.0  # a margin of one cell on each side of the columns
     cells = (cell[:, 0].max() + 3.0) * width * (1.0 if group is None else group.max() + 1.0)
-    if not np.isfinite(cells) or cells > CELLS_MAX:
+    if cells > CELLS_MAX:
         return None
     key = ((cell[:, 0] + 1.0) * width + cell[:, 1] + 1.0).astype(np.int64)
     if group is not None:
