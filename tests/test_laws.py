@@ -364,5 +364,6 @@ def test_grid_pairs_are_the_brute_force_pairs_anywhere(n, c, offset, spread, see
     rng = np.random.default_rng(seed)
     lattice = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2) * c
     p = offset + np.concatenate([lattice[:n // 2], rng.uniform(0.0, spread, (n - n // 2, 2))])
-    expected = {(i, j) for i, j in brute_force_edges(p, c) if i < j}
-    assert set(map(tuple, close_pairs(p, c).tolist())) == expected
+    dx, dy = (p[None, :, :] - p[:, None, :]).transpose(2, 0, 1)
+    expected = np.argwhere(np.triu(np.sqrt(dx * dx + dy * dy) < c, 1))  # every pair's rule
+    np.testing.assert_array_equal(close_pairs(p, c), expected)
