@@ -875,7 +875,11 @@ def fuzz_run(tmp_path_factory) -> FuzzRun:
         robots = {i: procs.start(zf("robot", FIG5, "--id", i, "--json", *sets), f"robot {i}")
                   for i in IDS}
         fuzzer.wait_line(r"^fuzzer ready", 120, stream="stdout")
-        recorder = procs.start(zf("record", FIG5, "--out", out, "--json", *sets), "recorder")
+        # room for the whole flood (some 250 MB): the backlog's bound, which drops what comes
+        # beyond it and says so in the log, is tests/test_recorder_backlog.py's; here, on a
+        # loaded machine, it dropped tick 23's truth once among 64,073 of the flood's
+        recorder = procs.start(zf("record", FIG5, "--out", out, "--json", *sets,
+                                  "--set", "runtime.recorder_backlog=1024"), "recorder")
 
         def progress() -> str:  # the last truth tick the fuzzer saw
             ticks = re.findall(r"^tick \d+$", fuzzer.text("stdout"), re.MULTILINE)
