@@ -17,7 +17,7 @@ import numpy as np
 
 from zformation.config import Config, parse_config
 from zformation.control.geometry import ObstacleSet, norms
-from zformation.control.pairs import close_pairs, grid_candidates
+from zformation.control.pairs import close_pairs
 from zformation.net import keys
 from zformation.net.messages import Event, MessageError, is_counts
 from zformation.net.plan_message import PlanMessage
@@ -246,18 +246,17 @@ def _inter_robot(xy: np.ndarray, collide: float) -> tuple[float, int]:
         iu = np.triu_indices(n, 1)
         gaps = gap[:, iu[0], iu[1]]
         return float(np.nanmin(gaps)), _onsets(gaps < collide)
-    # every frame at once: pairs of present robots within `reach` of each other in one
-    # frame (one grid, the frame a group), keyed f·N² + i·N + j; the smallest gap among
-    # them, or, when none is within `reach`, of each robot's nearest in its frame
+    # every frame at once: one k-d tree over the present robots of all frames, stacked
+    # apart in z (no pair across two frames is nearer than `reach`), pairs (frame, i, j)
+    # keyed f·N² + i·N + j; the smallest gap among them, or, when none is within `reach`,
+    # of each robot's nearest in its frame
     index = np.flatnonzero(~np.isnan(xy).any(axis=2).reshape(-1))  # f·N + i, absent left out
     if len(index) < 2:
         return float("inf"), 0
     flat = xy.reshape(-1, 2)
     points, frame = flat[index], index // n
     reach = max(collide, 1e-9) * 4.0
-    pairs = grid_candidates(points, reach, frame)
-    if pairs is None:  # a grid too large to key: a k-d tree over the frames stacked in z
-        pairs = _stacked_tree(points, frame, reach).query_pairs(reach, output_type="ndarray")
+    pairs = _stacked_tree(points, frame, reach).query_pairs(reach, output_type="ndarray")
     pairs = np.sort(index[pairs.reshape(-1, 2)], axis=1)
     gaps = norms(flat[pairs[:, 0]] - flat[pairs[:, 1]])
     near = gaps < reach

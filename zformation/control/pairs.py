@@ -2,20 +2,14 @@
 close pairs that collision checks, metrics and the viewer follow.
 
 Both come from one rule, ‖p_j − p_i‖ < distance: a dense (N, N) comparison for small sets,
-above ``DENSE_NEIGHBOUR_LIMIT`` points a grid of cells (O(N) for a fleet spread out), with
-the same result.
+a k-d tree (O(N log N)) above ``DENSE_NEIGHBOUR_LIMIT`` points, with the same result.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-DENSE_NEIGHBOUR_LIMIT = 96  # above this many points, the search uses a grid of cells
-# a cell and the four neighbours after it (of eight): each pair of cells is looked at once
-FORWARD = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
-CELLS_MAX = 2**40  # cells of a grid, beyond which its keys are no longer exact: a k-d tree
-REACH_CELLS = 1e6  # cells from the origin within which a point's cell is its own, not its
-# neighbour's, despite rounding (the side's margin of 1e-9 against a rounding of 1e-16)
+DENSE_NEIGHBOUR_LIMIT = 96  # above this many points, the search uses a k-d tree
 
 
 def _close_matrix(points: np.ndarray, distance: float) -> np.ndarray:
@@ -24,48 +18,11 @@ def _close_matrix(points: np.ndarray, distance: float) -> np.ndarray:
     return np.einsum("ijk,ijk->ij", delta, delta) < distance**2
 
 
-def grid_candidates(points: np.ndarray, distance: float,
-                    group: np.ndarray | None = None) -> np.ndarray | None:
-    """Pairs (P, 2) of distinct points (of one `group`, if given) in one cell or two
-    adjacent cells of a grid of side just above `distance`: every pair closer than that is
-    among them (and more), in no order. None when the grid would be too large to key."""
-    side = distance * (1.0 + 1e-9)  # a pair closer than `distance` is at most a cell apart
-    if not np.isfinite(points).all() or not np.abs(points).max() < REACH_CELLS * side:
-        return None
-    cell = np.floor(points / side)
-    cell -= cell.min(axis=0)
-    width = cell[:, 1].max() + 3.0  # a margin of one cell on each side of the columns
-    cells = (cell[:, 0].max() + 3.0) * width * (1.0 if group is None else group.max() + 1.0)
-    if cells > CELLS_MAX:
-        return None
-    key = ((cell[:, 0] + 1.0) * width + cell[:, 1] + 1.0).astype(np.int64)
-    if group is not None:
-        key += group.astype(np.int64) * int((cell[:, 0].max() + 3.0) * width)
-    order = np.argsort(key, kind="stable")
-    ordered = key[order]
-    found = []
-    for dx, dy in FORWARD:
-        target = key + int(dx * width + dy)
-        low = np.searchsorted(ordered, target, "left")
-        count = np.searchsorted(ordered, target, "right") - low
-        first = np.repeat(np.arange(len(points)), count)
-        start = np.repeat(low - np.cumsum(count) + count, count)
-        second = order[start + np.arange(len(first))]
-        keep = first < second if (dx, dy) == (0, 0) else slice(None)
-        found.append(np.stack([first[keep], second[keep]], axis=1))
-    return np.concatenate(found)
-
-
 def _tree_pairs(points: np.ndarray, distance: float) -> np.ndarray:
-    """Pairs (P, 2), i < j, closer than `distance`, in no order: from a grid of cells (a
-    k-d tree's where the grid would be too large)."""
-    pairs = grid_candidates(points, distance)
-    if pairs is None:
-        from scipy.spatial import cKDTree
+    """Pairs (P, 2), i < j, closer than `distance`, in no order (a k-d tree's)."""
+    from scipy.spatial import cKDTree
 
-        pairs = cKDTree(points).query_pairs(distance, output_type="ndarray").reshape(-1, 2)
-    else:
-        pairs = np.sort(pairs, axis=1)
+    pairs = cKDTree(points).query_pairs(distance, output_type="ndarray").reshape(-1, 2)
     x, y = points[:, 0], points[:, 1]
     dx, dy = x[pairs[:, 1]] - x[pairs[:, 0]], y[pairs[:, 1]] - y[pairs[:, 0]]
     return pairs[np.sqrt(dx * dx + dy * dy) < distance]  # np.linalg.norm's, bit for bit
