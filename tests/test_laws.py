@@ -357,10 +357,10 @@ def test_robot_controller_matches_batch_with_template():
 @settings(max_examples=25, deadline=None)
 @given(st.integers(97, 400), st.floats(0.05, 6.0), st.floats(-1e4, 1e4),
        st.floats(0.5, 60.0), st.integers(0, 2**32 - 1))
-def test_grid_pairs_are_the_brute_force_pairs_anywhere(n, c, offset, spread, seed):
-    """The grid of cells finds every pair closer than c, wherever the fleet is and however
-    tight: points on a lattice of pitch c (pairs at exactly c are not closer than c) and
-    random ones."""
+def test_large_close_pairs_are_the_pair_rule_anywhere(n, c, offset, spread, seed):
+    """Above DENSE_NEIGHBOUR_LIMIT points, close_pairs finds every pair closer than c,
+    wherever the fleet is and however tight: points on a lattice of pitch c (pairs at
+    about c, on either side of it by rounding) and random ones."""
     rng = np.random.default_rng(seed)
     lattice = np.stack(np.meshgrid(np.arange(20), np.arange(20)), -1).reshape(-1, 2) * c
     p = offset + np.concatenate([lattice[:n // 2], rng.uniform(0.0, spread, (n - n // 2, 2))])
