@@ -659,11 +659,13 @@ def cmd_router(args: argparse.Namespace) -> int:
                       f"stays: no members' ACL by Zenoh id on top of it")
     with Bus(config):
         endpoints = listen_endpoints(config)
+        members_only = shedding is not None and "access_control" in shedding
         say("router", f"Zenoh router listening on {', '.join(endpoints)}"
                       + ("" if shedding is None else f"; shedding floods on the keys of "
-                                                     f"fleet {args.config}"))
+                                                     f"fleet {args.config}")
+                      + ("; only the fleet's members publish there" if members_only else ""))
         status.emit("router", "listening", endpoints=endpoints, shedding=shedding is not None,
-                    members_only=shedding is not None and "access_control" in shedding)
+                    members_only=members_only)
         while not stop.wait(0.5):
             pass
     return 0

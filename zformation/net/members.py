@@ -1,14 +1,15 @@
 """The fleet's members by Zenoh id: who may publish on the fleet's keys (issue 20).
 
-A flood that the router's ACL refuses costs the fleet nothing but the router's CPU; one
-that reaches the receivers is refused by each of them, in Python. Without TLS the router
-knows a client only by its Zenoh id, which the client chooses. So every member of a run
-takes an id derived from a secret it shares with the router (``ZF_FLEET_SECRET``, which
-`launch` draws at random for its own router and hands to its children), and the router
-lets only those ids put, query, serve or answer queries, or declare liveliness tokens on
-``zf/<fleet>/**``. Anyone else (a laptop with another fleet's config, a second fleet of
-the same name, a broken tool) may still subscribe to the fleet, watch its liveliness, and
-use every other key (ROS 2's among them).
+A flood that reaches the receivers is refused by each of them, in Python; one that the
+router's ACL refuses costs only the router's CPU, and one whose sender is told of no
+subscriber never leaves it. Without TLS the router knows a client only by its Zenoh id,
+which the client chooses. So every member of a run takes an id derived from a secret it
+shares with the router (``ZF_FLEET_SECRET``, which `launch` draws at random for its own
+router and hands to its children), and the router lets only those ids put, query, serve
+or answer queries, or declare liveliness tokens on ``zf/<fleet>/**``, and tells no one
+else who subscribes or serves there. Anyone else (a laptop with another fleet's config, a
+second fleet of the same name, a broken tool) may still subscribe to the fleet, watch its
+liveliness, and use every other key (ROS 2's among them).
 
 This keeps out mistakes and strangers who do not hold the secret; it is not
 authentication: Zenoh ids travel in clear on the wire, so whoever can read the traffic
