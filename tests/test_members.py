@@ -176,3 +176,11 @@ def test_a_stranger_is_not_told_who_subscribes_so_its_puts_stay_home(members_rou
         time.sleep(0.3)  # what the router would tell the stranger has come
         assert theirs.matching_status.matching is False
         ros2.undeclare()
+
+
+def test_a_member_started_twice_is_told_why_it_cannot_join(members_router):
+    from zformation.net.zenoh_session import Bus
+
+    with zenoh.open(as_member(members_router, "operator")), \
+            pytest.raises(ConnectionError, match="the same member started twice"):
+        Bus(as_member(members_router, "operator"))

@@ -168,7 +168,10 @@ class Bus:
                 break
             except Exception as exc:  # zenoh reports an unreachable router as ZError
                 if time.monotonic() + OPEN_RETRY > deadline:
-                    raise ConnectionError(f"cannot open a Zenoh session: {exc}") from None
+                    held = json.loads(config.get_json("id")) is not None
+                    raise ConnectionError(f"cannot open a Zenoh session: {exc}" + (
+                        " (or its router has a session of this fleet member's Zenoh id "
+                        "already: the same member started twice?)" if held else "")) from None
                 if waiting is not None:
                     waiting()
                     waiting = None
