@@ -102,8 +102,9 @@ def test_the_router_refuses_a_strangers_puts_and_tokens_on_the_fleets_keys(membe
         listener.declare_subscriber("0/**", lambda s: on(s, got))
         listener.liveliness().declare_subscriber(keys.alive_key(FLEET, "robot", "*"),
                                                  lambda s: on(s, alive))
-        time.sleep(0.5)  # the subscriptions reach the router
         state = f"zf/{FLEET}/robot/1/state/0/0"
+        wait_matching(member.declare_publisher(state),  # the subscriptions reached the router
+                      stranger.declare_publisher("0/robot1/cmd_vel"))
         sure(stranger, state, b"stranger")
         sure(stranger, "0/robot1/cmd_vel", b"stranger")  # ROS 2's keys stay open to all
         forged = stranger.liveliness().declare_token(keys.alive_key(FLEET, "robot", 3))
@@ -111,7 +112,7 @@ def test_the_router_refuses_a_strangers_puts_and_tokens_on_the_fleets_keys(membe
         token = member.liveliness().declare_token(keys.alive_key(FLEET, "robot", 1))
         with cond:
             assert cond.wait_for(lambda: len(got) >= 2 and alive, 10), (got, alive)
-        time.sleep(0.3)  # what else was coming has come
+        time.sleep(0.3)  # what else was coming has come (nothing should: no event to wait on)
         forged.undeclare()
         token.undeclare()
     assert sorted(got) == [("0/robot1/cmd_vel", b"stranger"), (state, b"member")]
@@ -127,11 +128,21 @@ def test_only_a_member_serves_the_fleets_queries(members_router):
             zenoh.open(as_member(members_router, RECORDER)) as recorder, \
             zenoh.open(as_member(members_router, WORLD)) as world:
         stranger.declare_queryable(sync, lambda query: query.reply(sync, b"forged"))
-        time.sleep(0.5)  # the declaration reaches the router (or is refused there)
+        time.sleep(0.5)  # the declaration reaches the router, or is refused (nothing to await)
         assert answers(world, sync) == []
         recorder.declare_queryable(sync, lambda query: query.reply(sync, b"recorder"))
-        time.sleep(0.5)
-        assert answers(world, sync) == [b"recorder"]
+        deadline = time.monotonic() + 10
+        while not (got := answers(world, sync)) and time.monotonic() < deadline:
+            time.sleep(0.05)  # until the recorder's declaration has reached the router
+        assert got == [b"recorder"]
+
+
+def wait_matching(*publishers: zenoh.Publisher) -> None:
+    """Until every publisher's session knows of a subscriber to its key."""
+    deadline = time.monotonic() + 10
+    while not all(pub.matching_status.matching for pub in publishers):
+        assert time.monotonic() < deadline, "no subscriber seen"
+        time.sleep(0.05)
 
 
 def answers(session: zenoh.Session, key: str) -> list[bytes]:
@@ -169,10 +180,7 @@ def test_a_stranger_is_not_told_who_subscribes_so_its_puts_stay_home(members_rou
         theirs = stranger.declare_publisher(state)
         ours = member.declare_publisher(state)
         cmd_vel = stranger.declare_publisher("0/robot1/cmd_vel")
-        deadline = time.monotonic() + 10
-        while not (ours.matching_status.matching and cmd_vel.matching_status.matching):
-            assert time.monotonic() < deadline, "the member never saw the subscriber"
-            time.sleep(0.05)
+        wait_matching(ours, cmd_vel)
         time.sleep(0.3)  # what the router would tell the stranger has come
         assert theirs.matching_status.matching is False
         ros2.undeclare()
