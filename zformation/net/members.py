@@ -65,7 +65,7 @@ def access_control(fleet: str, ids: tuple[int, ...], secret: str) -> dict[str, o
     serve queries (the recorder's sync, the run's start) and reply, or declare liveliness
     tokens, and only members are told who subscribes or serves there (so that a stranger's
     session drops its puts itself, and the router need not read them: measured in
-    bench/bench_flood.py); everything else is allowed to everyone. (Zenoh's ACL allows a
+    bench/bench_acl_flood.py); everything else is allowed to everyone. (Zenoh's ACL allows a
     message when any subject of its client allows it: a member is also "anyone", whose
     policy denies.)"""
     own = [keys.fleet_prefix(fleet)]
