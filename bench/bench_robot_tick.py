@@ -31,6 +31,7 @@ from pathlib import Path
 from machine import machine_facts
 
 from zformation.config import parse_config
+from zformation.cores.core_kit import ManualClock
 from zformation.cores.robot_core import RobotCore
 from zformation.net import cells
 from zformation.net.messages import Event, Sense, State
@@ -47,17 +48,6 @@ count = {n}
 layout = "grid"
 spacing = 2.0
 """
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def monotonic(self) -> float:
-        return self.t
-
-    def wall(self) -> float:
-        return 1e9 + self.t
 
 
 def inputs(config, robot_id: int, ticks: int) -> list[tuple[bytes, list]]:
@@ -83,7 +73,7 @@ def inputs(config, robot_id: int, ticks: int) -> list[tuple[bytes, list]]:
 def run(n: int, ticks: int, profile: bool, pause: float = 0.0) -> dict:
     config = parse_config(tomllib.loads(FLEET.format(n=n)))
     robot_id = config.ids[len(config.ids) // 2 - 2]  # one inside the grid
-    clock = FakeClock()
+    clock = ManualClock(wall_offset=1e9)
     core = RobotCore(config, robot_id, clock)
     core.on_world(True)
     feed = inputs(config, robot_id, ticks)
@@ -94,7 +84,7 @@ def run(n: int, ticks: int, profile: bool, pause: float = 0.0) -> dict:
     for sense, latest in feed:
         if pause:
             time.sleep(pause)
-        clock.t += 1.0 / config.control.rate
+        clock.now += 1.0 / config.control.rate
         core.on_states(latest)
         out = core.on_sense(sense)
         assert any(o.leaf == "cmd" for o in out)

@@ -11,6 +11,7 @@ from pathlib import Path
 from conftest import NO_VIEWER
 
 from zformation.config import load_config
+from zformation.cores.core_kit import ManualClock
 from zformation.net.messages import Event, MessageError
 from zformation.runlog import RunLog, read_run_log
 from zformation.sim.batch import run_batch
@@ -78,14 +79,8 @@ def events_of(log: RunLog) -> list[Event]:
     return out
 
 
-class FakeClock:
-    """The time a test sets, for the pure cores: monotonic and wall seconds."""
+class FakeClock(ManualClock):
+    """The time a test sets (``now``) for the pure cores, from 100 s; the wall 1e9 s ahead."""
 
     def __init__(self) -> None:
-        self.now = 100.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def wall(self) -> float:
-        return 1e9 + self.now
+        super().__init__(now=100.0, wall_offset=1e9)

@@ -11,6 +11,7 @@ import pytest
 from fleet import FIG5
 
 from zformation.config import Config, load_config
+from zformation.cores.core_kit import ManualClock
 from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore
 from zformation.net import keys
@@ -19,7 +20,7 @@ from zformation.net.messages import Command, Event, LinkReport, Sense, State, Tr
 from zformation.net.receiver import report_due
 from zformation.runlog import read_run_log
 from zformation.sim.batch import run_batch
-from zformation.sim.memory_bus import MemoryBus, SimClock
+from zformation.sim.memory_bus import MemoryBus
 
 TRAJECTORY_TOL = 1e-6  # m: the cores' run and the vectorised fleet's
 
@@ -33,7 +34,7 @@ def grid(tmp_path: Path, count: int, spacing: float, *sets: str) -> Config:
 
 
 def bus_run(config: Config) -> tuple[WorldCore, list[RobotCore], list[tuple[str, float, bytes]]]:
-    clock = SimClock()
+    clock = ManualClock()
     world = WorldCore(config, "lockstep", clock)
     robots = [RobotCore(config, rid, clock) for rid in config.ids]
     recorded: list[tuple[str, float, bytes]] = []

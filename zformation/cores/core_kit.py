@@ -36,6 +36,20 @@ class Clock:
     wall = staticmethod(time.time)
 
 
+class ManualClock(Clock):
+    """Seconds that whoever drives the cores sets (``now``), for both clocks, the wall
+    `wall_offset` ahead: an in-process bus's simulated time, a test's or a benchmark's."""
+
+    def __init__(self, now: float = 0.0, wall_offset: float = 0.0):
+        self.now, self.wall_offset = now, wall_offset
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def wall(self) -> float:
+        return self.now + self.wall_offset
+
+
 class Rejections:
     """Malformed or unexpected messages, counted by reason and dropped."""
 

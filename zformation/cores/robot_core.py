@@ -297,8 +297,8 @@ class RobotCore:
 
     def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float | None,
               policy: Policy, tick: Tick) -> bool:
-        """A state (come at `at`; None: now) to the policy; True if the tick's command is
-        now due."""
+        """A state (come at `at`; None: now) to the policy; True if the tick's command may
+        now be due (the policy commands on states and has not yet): ``_command`` asks it."""
         verdict = policy.take_state(state, payload, cell, tick, at)
         if verdict is None:
             return False
@@ -306,7 +306,7 @@ class RobotCore:
             self._reject(verdict.reason)
             return False
         self._offer(verdict, tick)
-        return policy.commands_on_states and tick.cmd is None and policy.ask(tick) is not None
+        return policy.commands_on_states and tick.cmd is None
 
     def _offer(self, offers: list[Offer], tick: Tick) -> None:
         for state, payload, at in offers:

@@ -24,7 +24,7 @@ from zformation.control.geometry import Obstacle, ObstacleSet
 from zformation.control.laws import control_update, obstacle_push
 from zformation.control.pairs import neighbour_edges
 from zformation.control.unicycle import offset_point, offset_velocity_to_unicycle
-from zformation.cores.core_kit import Published
+from zformation.cores.core_kit import ManualClock, Published
 from zformation.cores.robot_core import RobotCore
 from zformation.cores.world_core import WorldCore, WorldSim
 from zformation.net import keys
@@ -33,7 +33,7 @@ from zformation.net.messages import Event, Truth, encode_obstacles, encode_state
 from zformation.net.plan_message import PlanMessage
 from zformation.physics.world import World
 from zformation.runlog import RunLogWriter
-from zformation.sim.memory_bus import MemoryBus, SimClock
+from zformation.sim.memory_bus import MemoryBus
 from zformation.viz.viewer import Viewer, write_log
 
 SMALL_FLEET = 32  # robots: at most this many, the state log's loops beat numpy passes
@@ -111,7 +111,7 @@ def _run_cores(config: Config, log: RunLogWriter, viewer: Viewer | None) -> int:
     """The world's and every robot's core on the in-memory bus; the log takes what the
     recorder of a lockstep run would but the senses and commands (and, lean, the states),
     and every plan and replan of the first robot (each robot plans alike)."""
-    clock = SimClock()
+    clock = ManualClock()
     world = WorldCore(config, "lockstep", clock)
     pushes = PushCache(config)  # a state's obstacle push, once for all who hear it
     robots = [RobotCore(config, rid, clock, pushes=pushes) for rid in config.ids]

@@ -25,7 +25,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Sequence
 
-from zformation.cores.core_kit import Clock, Published
+from zformation.cores.core_kit import ManualClock, Published
 from zformation.cores.robot_core import Out, RobotCore
 from zformation.cores.world_core import Put, WorldCore
 from zformation.net import keys
@@ -45,24 +45,11 @@ def _decoded(payload: bytes) -> State | None:
         return None
 
 
-class SimClock(Clock):
-    """Simulated seconds, for both of a core's clocks: what the bus sets."""
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def monotonic(self) -> float:
-        return self.now
-
-    def wall(self) -> float:
-        return self.now
-
-
 class MemoryBus:
     """`world` and `robots` (on `clock`) exchanging their messages; `record(key, t,
     payload)` takes every message as it is published, `t` its publisher's time [s]."""
 
-    def __init__(self, world: WorldCore, robots: Sequence[RobotCore], clock: SimClock,
+    def __init__(self, world: WorldCore, robots: Sequence[RobotCore], clock: ManualClock,
                  record: Callable[[str, float, Published], None]):
         self.world, self.robots, self.clock, self.record = world, robots, clock, record
         fleet = world.fleet
