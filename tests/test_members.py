@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import threading
 import time
 
@@ -21,6 +22,7 @@ from zformation.net.members import (
     SECRET_ENV,
     WORLD,
     Member,
+    access_control,
     member_zid,
     members,
     robot_member,
@@ -184,6 +186,48 @@ def test_a_stranger_is_not_told_who_subscribes_so_its_puts_stay_home(members_rou
         time.sleep(0.3)  # what the router would tell the stranger has come
         assert theirs.matching_status.matching is False
         ros2.undeclare()
+
+
+def test_the_router_refuses_a_strangers_puts_even_where_it_knows_the_subscriber(
+        processes, free_port, tmp_path):
+    """The ingress rule alone: a router with the members' ACL but for the rule that hides
+    subscribers from strangers tells the stranger of the member's subscription, so the
+    stranger's session sends its puts, and the router drops them where they come in."""
+    acl = access_control(FLEET, CONFIG.ids, SECRET)
+    acl["rules"] = [rule for rule in acl["rules"] if rule["id"] != "unseen"]
+    acl["policies"][0]["rules"] = ["strangers"]
+    config = tmp_path / "router.json5"
+    config.write_text(json.dumps({"mode": "router",
+                                  "listen": {"endpoints": [endpoint(free_port)]},
+                                  "scouting": {"multicast": {"enabled": False}},
+                                  "access_control": acl}))
+    processes.start([sys.executable, "-c", "import sys, time, zenoh; "
+                     "s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); time.sleep(600)",
+                     str(config)], "router")
+    wait_listening(free_port, STARTUP)
+    state = f"zf/{FLEET}/robot/1/state/0/0"
+    got: list[bytes] = []
+    cond = threading.Condition()
+
+    def on(sample: zenoh.Sample) -> None:
+        with cond:
+            got.append(sample.payload.to_bytes())
+            cond.notify_all()
+
+    with zenoh.open(as_member(free_port, robot_member(2))) as subscriber, \
+            zenoh.open(client(free_port)) as stranger, \
+            zenoh.open(as_member(free_port, robot_member(1))) as member:
+        subscriber.declare_subscriber(state, on)
+        theirs = stranger.declare_publisher(
+            state, congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_matching(theirs, member.declare_publisher(state))  # the stranger was told
+        for _ in range(20):
+            theirs.put(b"stranger")
+        sure(member, state, b"member")
+        with cond:
+            assert cond.wait_for(lambda: got, 10)
+        time.sleep(0.3)  # what else was coming has come (nothing should: no event to wait on)
+    assert got == [b"member"]
 
 
 def test_a_member_started_twice_is_told_why_it_cannot_join(members_router):
