@@ -12,6 +12,10 @@ from zformation.control.geometry import ObstacleSet
 from zformation.control.pairs import DENSE_NEIGHBOUR_LIMIT, close_pairs
 from zformation.net.messages import Event
 
+ALL_PAIRS_LIMIT = 24  # robots: up to this many, every pair at every substep in one pass
+# (faster there; above, the pairs near at the last substep only: 0.14 against 0.52 ms a
+# tick at 64 robots, 0.43 against 2.25 at 96)
+
 
 class CollisionMonitor:
     """Reports each collision once, when it begins."""
@@ -24,13 +28,13 @@ class CollisionMonitor:
         self.count = 0
         self._active: set[tuple] = set()
         n = len(self.ids)
-        self._pairs = np.triu_indices(n, 1) if n <= DENSE_NEIGHBOUR_LIMIT else None
+        self._pairs = np.triu_indices(n, 1) if n <= ALL_PAIRS_LIMIT else None
 
     def _close_robots(self, path: np.ndarray) -> np.ndarray:
         """Pairs (P, 2), i < j, closer than two radii at some step of `path` (S, N, 3):
         those of the last step within two radii and twice the farthest any robot was from
         its last position (no closer pair can exist), checked at every step; a small
-        fleet's pairs all checked at once."""
+        fleet's pairs (up to ``ALL_PAIRS_LIMIT`` robots) all checked at once."""
         if self._pairs is not None:
             first, second = self._pairs
             delta = path[:, second, :2] - path[:, first, :2]
