@@ -195,7 +195,7 @@ def test_the_router_refuses_a_strangers_puts_even_where_it_knows_the_subscriber(
     stranger's session sends its puts, and the router drops them where they come in."""
     acl = access_control(FLEET, CONFIG.ids, SECRET)
     acl["rules"] = [rule for rule in acl["rules"] if rule["id"] != "unseen"]
-    acl["policies"][0]["rules"] = ["strangers"]
+    next(p for p in acl["policies"] if p["id"] == "strangers")["rules"] = ["strangers"]
     config = tmp_path / "router.json5"
     config.write_text(json.dumps({"mode": "router",
                                   "listen": {"endpoints": [endpoint(free_port)]},
@@ -205,29 +205,31 @@ def test_the_router_refuses_a_strangers_puts_even_where_it_knows_the_subscriber(
                      "s = zenoh.open(zenoh.Config.from_file(sys.argv[1])); time.sleep(600)",
                      str(config)], "router")
     wait_listening(free_port, STARTUP)
-    state = f"zf/{FLEET}/robot/1/state/0/0"
-    got: list[bytes] = []
+    state, cmd_vel = f"zf/{FLEET}/robot/1/state/0/0", "0/robot1/cmd_vel"  # ROS 2's: open
+    got: list[tuple[str, bytes]] = []
     cond = threading.Condition()
 
     def on(sample: zenoh.Sample) -> None:
         with cond:
-            got.append(sample.payload.to_bytes())
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
             cond.notify_all()
 
     with zenoh.open(as_member(free_port, robot_member(2))) as subscriber, \
             zenoh.open(client(free_port)) as stranger, \
             zenoh.open(as_member(free_port, robot_member(1))) as member:
         subscriber.declare_subscriber(state, on)
+        subscriber.declare_subscriber(cmd_vel, on)
         theirs = stranger.declare_publisher(
             state, congestion_control=zenoh.CongestionControl.BLOCK)
-        wait_matching(theirs, member.declare_publisher(state))  # the stranger was told
+        wait_matching(theirs, member.declare_publisher(state),  # the stranger was told
+                      stranger.declare_publisher(cmd_vel))
         for _ in range(20):
             theirs.put(b"stranger")
+        sure(stranger, cmd_vel, b"after")  # behind its puts on the one link: all came by then
         sure(member, state, b"member")
         with cond:
-            assert cond.wait_for(lambda: got, 10)
-        time.sleep(0.3)  # what else was coming has come (nothing should: no event to wait on)
-    assert got == [b"member"]
+            assert cond.wait_for(lambda: len(got) >= 2, 10), got
+    assert sorted(got) == [(cmd_vel, b"after"), (state, b"member")]
 
 
 def test_a_member_started_twice_is_told_why_it_cannot_join(members_router):
