@@ -1,14 +1,19 @@
 """How fast could `zformation sim` be if the law cost nothing? A bound for issue 21's targets.
 
 `zformation sim` as a whole (``bench_batch.whole``: the run, its log, the log read back and
-its metrics) at 4 robots on both paths, three ways, alternating run by run, each run its
-own process: the older code (SRC, e.g. `b7e7767`), the current code, and the current code
-with the control law's step replaced by one that costs nothing (every robot commanded
-(0, 0): ``_Fleet.step`` on the vectorised path, ``RobotController.step`` on the per-robot
-path). What the free-law runs still take is everything but the law: the physics, the
-messages and cores, the log, the viewer, the metrics. If that is more than a quarter of
-the older code's time, no faster law (compiled or not) gives 4× at 4 robots.
-Usage: python bench/bench_bound.py --baseline SRC [--robots 4] [--repeat 7] [--out F]
+its metrics) at 4 robots on both paths (the vectorised one over 60 s, the per-robot one
+over 20 s of links at 100 ms and 20 % loss), four codes alternating run by run, each run
+its own process: the older code (SRC, e.g. `b7e7767`), the current code, the current code
+with the control law's step replaced by one that costs nothing ("free_law": every robot
+commanded (0, 0), by ``_Fleet.step`` on the vectorised path and ``RobotController.step`` on
+the per-robot path), and with the physics free as well ("free_step": no integration, no
+obstacle within sensor range, no collision check). What the free-law runs still take is
+everything but the law (the physics, the cores and their messages, the log, the viewer
+channels, the metrics); the free-step runs, everything but the law and the physics. If
+that is more than a quarter of the older code's time, no faster law or physics (compiled
+or not) gives 4× at 4 robots. The free runs' robots stand still, so their logs are smaller
+(they compress better): the bound is optimistic.
+Usage: python bench/bench_bound.py --baseline SRC [--robots 4] [--repeat 9] [--out F]
 """
 
 from __future__ import annotations
@@ -42,8 +47,8 @@ def free_law() -> None:
 
 
 def free_physics() -> None:
-    """The world stands still at no cost: no integration, no obstacle within sensor range,
-    no collision check."""
+    """The world stands still at no cost: no integration, no obstacle within sensor range
+    (the bench fleet draws no pose noise), no collision check."""
     import numpy as np
 
     from zformation.physics.collisions import CollisionMonitor
@@ -85,7 +90,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--baseline", help="a checkout of the older code (its full log)")
     parser.add_argument("--robots", type=int, default=4)
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--repeat", type=int, default=9)
     parser.add_argument("--out", default="bench/results/bound.json")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--duration", type=float, default=60.0, help=argparse.SUPPRESS)

@@ -37,7 +37,7 @@ except ImportError:
     print(json.dumps({"installed": False})); sys.exit()
 out = {"installed": True, "version": getattr(module, "__version__", "?"),
        "numpy_rss_mib": base, "import_s": time.perf_counter() - start,
-       "import_rss_mib": rss() - base}
+       "import_extra_rss_mib": rss() - base}
 if sys.argv[1] == "numba":
     @module.njit(cache=True)
     def pull(p, out):
@@ -53,7 +53,7 @@ if sys.argv[1] == "numba":
     start = time.perf_counter()
     pull(np.zeros((4, 2)), np.zeros((4, 2)))
     out["first_call_s"] = time.perf_counter() - start
-    out["after_first_call_rss_mib"] = rss() - base
+    out["first_call_extra_rss_mib"] = rss() - base
 print(json.dumps(out))
 """
 
@@ -80,8 +80,8 @@ def main() -> None:
                 print(f"{module}: not installed for {args.python}")
                 continue
             row = {"module": module, "version": runs[0]["version"], "runs": runs}
-            for key in ("import_s", "import_rss_mib", "first_call_s",
-                        "after_first_call_rss_mib"):
+            for key in ("import_s", "import_extra_rss_mib", "first_call_s",
+                        "first_call_extra_rss_mib"):
                 if key in runs[0]:
                     # the first run compiles; the others load the cache
                     values = [r[key] for r in (runs[1:] if key == "first_call_s" else runs)]

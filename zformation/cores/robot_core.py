@@ -298,7 +298,8 @@ class RobotCore:
     def _take(self, state: State, payload: bytes, cell: cells.Cell, at: float | None,
               policy: Policy, tick: Tick) -> bool:
         """A state (come at `at`; None: now) to the policy; True if the tick's command may
-        now be due (the policy commands on states and has not yet): ``_command`` asks it."""
+        now be due (the policy commands on states and the tick has no command yet):
+        ``_command`` asks the policy."""
         verdict = policy.take_state(state, payload, cell, tick, at)
         if verdict is None:
             return False
