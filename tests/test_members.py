@@ -182,8 +182,9 @@ def test_a_stranger_is_not_told_who_subscribes_so_its_puts_stay_home(members_rou
         theirs = stranger.declare_publisher(state)
         ours = member.declare_publisher(state)
         cmd_vel = stranger.declare_publisher("0/robot1/cmd_vel")
+        # the router tells the stranger of the subscriber's declarations in their order:
+        # once it knows of the later one (ROS 2's key), it would know of the state's
         wait_matching(ours, cmd_vel)
-        time.sleep(0.3)  # what the router would tell the stranger has come
         assert theirs.matching_status.matching is False
         ros2.undeclare()
 

@@ -649,14 +649,13 @@ def cmd_router(args: argparse.Namespace) -> int:
     elif args.overrides:
         raise ConfigError("--set", "needs a scenario config file")
     stop = stop_event()
-    config = zenoh_config(NetworkConfig(), options, "router", shedding)
     if shedding and "access_control" in shedding and args.zenoh_config and json.loads(
             zenoh_config(NetworkConfig(), options, "router").get_json("access_control/enabled")):
         # the file's ACL (TLS certificates: robot k on its own keys) is the stricter
         shedding.pop("access_control")
-        config = zenoh_config(NetworkConfig(), options, "router", shedding)
         say("router", f"{members.SECRET_ENV} is set, but {args.zenoh_config}'s access control "
                       f"stays: no members' ACL by Zenoh id on top of it")
+    config = zenoh_config(NetworkConfig(), options, "router", shedding)
     with Bus(config):
         endpoints = listen_endpoints(config)
         members_only = shedding is not None and "access_control" in shedding
